@@ -1,0 +1,115 @@
+"""Vector envs behind one contract (:mod:`envs.base`), for every suite the algorithms train on.
+
+``make_env(name, ...)`` is the only entry point the algorithm scripts use. ``resolve_env(name)``
+maps a user-facing name (or alias) to ``(canonical_name, suite)``; ``suite`` selects the
+``suites:`` block of hparams.yaml:
+
+- ``playground``: MuJoCo Playground (MJX on JAX), :mod:`envs.playground`
+- ``humanoidbench``: the in-environment HumanoidBench-like suite (``HBLike-*`` gymnasium ids,
+  :mod:`envs.hblike`) and the real ``humanoid_bench`` package (``h1-*-v0``, ``h1hand-*-v0``,
+  :mod:`envs.humanoidbench`), both stepped on CPU MuJoCo in SubprocVecEnv
+- ``gymnasium``: any other gymnasium id, :mod:`envs.gym_vec`
+
+Suite-specific options (domain randomisation, push perturbations, ...) are keyword arguments of
+``make_env``; a suite that cannot honour an option set away from its neutral value refuses it
+instead of ignoring it.
+"""
+
+from __future__ import annotations
+
+import difflib
+from typing import Any
+
+import torch
+
+from envs.base import VecEnv
+
+__all__ = ["EnvError", "VecEnv", "make_env", "resolve_env"]
+
+
+class EnvError(ValueError):
+    """A task name or env option that cannot be honoured; the message says how to fix it."""
+
+
+def _gymnasium_ids() -> list[str]:
+    import gymnasium
+
+    import envs.hblike  # noqa: F401  (registers the HBLike-* ids)
+
+    return list(gymnasium.registry.keys())
+
+
+def resolve_env(name: str) -> tuple[str, str]:
+    """Returns (canonical name, suite) or raises EnvError naming close matches."""
+    from envs import humanoidbench, playground
+
+    # Cheapest look-ups first: importing MuJoCo Playground takes ~10 s (JAX and every task).
+    gym_ids = _gymnasium_ids()
+    if humanoidbench.is_humanoidbench_id(name):
+        return name, "humanoidbench"
+    if name in gym_ids:
+        return name, "humanoidbench" if name.startswith("HBLike-") else "gymnasium"
+    canonical = playground.canonical_name(name)
+    if canonical is not None:
+        return canonical, "playground"
+    known = gym_ids + playground.known_names()
+    matches = difflib.get_close_matches(name, known, n=5, cutoff=0.6)
+    hint = f" Did you mean: {', '.join(matches)}?" if matches else ""
+    raise EnvError(
+        f"unknown env {name!r}.{hint} Pass a MuJoCo Playground task, an HBLike-*/h1-*/h1hand-* "
+        "HumanoidBench task, or any registered gymnasium id."
+    )
+
+
+# The neutral value of every suite option: a suite that does not support an option accepts it
+# only at this value.
+NEUTRAL_OPTIONS: dict[str, Any] = {
+    "episode_length": None,
+    "domain_randomization": False,
+    "push_perturbations": False,
+    "tuned_reward": False,
+    "physics_impl": "jax",
+    "menagerie_path": None,
+}
+
+
+def _refuse_unsupported(suite: str, options: dict[str, Any], supported: set[str]) -> None:
+    for key, value in options.items():
+        if key not in NEUTRAL_OPTIONS:
+            raise EnvError(f"unknown env option {key!r}")
+        if key not in supported and value != NEUTRAL_OPTIONS[key]:
+            raise EnvError(
+                f"--{key.replace('_', '-')} {value} is not supported by {suite} envs; "
+                f"leave it at {NEUTRAL_OPTIONS[key]}"
+            )
+
+
+def make_env(
+    name: str,
+    num_envs: int,
+    seed: int,
+    device: torch.device | str = "cpu",
+    *,
+    render: bool = False,
+    **options: Any,
+) -> VecEnv:
+    """Builds ``num_envs`` copies of task ``name`` as a VecEnv with tensors on ``device``.
+
+    ``render=True`` asks for an env whose ``render()`` works (CPU suites must create their
+    simulators with a renderer); options are those of NEUTRAL_OPTIONS.
+    """
+    canonical, suite = resolve_env(name)
+    if suite == "playground":
+        from envs.playground import PlaygroundVecEnv
+
+        _refuse_unsupported(suite, options, set(NEUTRAL_OPTIONS))
+        return PlaygroundVecEnv(canonical, num_envs, seed, device, **options)
+    from envs import humanoidbench
+    from envs.gym_vec import GymVecEnv
+
+    _refuse_unsupported(suite, options, {"episode_length"})
+    if humanoidbench.is_humanoidbench_id(canonical):
+        humanoidbench.ensure_installed(canonical)
+    return GymVecEnv(
+        canonical, num_envs, seed, device, episode_length=options.get("episode_length"), render=render
+    )

@@ -107,9 +107,21 @@ def make_env(
     from envs import humanoidbench
     from envs.gym_vec import GymVecEnv
 
-    _refuse_unsupported(suite, options, {"episode_length"})
+    make_kwargs: dict[str, Any] = {}
+    if canonical.startswith("HBLike-"):
+        # The HumanoidBench-like suite builds its robot from Menagerie's unitree_h1.
+        _refuse_unsupported(suite, options, {"episode_length", "menagerie_path"})
+        make_kwargs["menagerie_path"] = options.get("menagerie_path")
+    else:
+        _refuse_unsupported(suite, options, {"episode_length"})
     if humanoidbench.is_humanoidbench_id(canonical):
         humanoidbench.ensure_installed(canonical)
     return GymVecEnv(
-        canonical, num_envs, seed, device, episode_length=options.get("episode_length"), render=render
+        canonical,
+        num_envs,
+        seed,
+        device,
+        episode_length=options.get("episode_length"),
+        render=render,
+        make_kwargs=make_kwargs,
     )

@@ -19,9 +19,13 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 from envs.base import EpisodeTracker, VecEnv
 
 
-def _make_single(env_id: str, episode_length: int | None, render: bool) -> Callable[[], gym.Env]:
+def _make_single(
+    env_id: str, episode_length: int | None, render: bool, make_kwargs: dict
+) -> Callable[[], gym.Env]:
     def thunk() -> gym.Env:
-        kwargs = {"render_mode": "rgb_array"} if render else {}
+        kwargs = dict(make_kwargs)
+        if render:
+            kwargs["render_mode"] = "rgb_array"
         if episode_length is not None:
             kwargs["max_episode_steps"] = episode_length
         env = gym.make(env_id, **kwargs)
@@ -44,8 +48,10 @@ class GymVecEnv(VecEnv):
         device: torch.device | str = "cpu",
         episode_length: int | None = None,
         render: bool = False,
+        make_kwargs: dict | None = None,
     ):
-        thunks = [_make_single(env_id, episode_length, render) for _ in range(num_envs)]
+        """``make_kwargs`` go to ``gymnasium.make`` in every worker."""
+        thunks = [_make_single(env_id, episode_length, render, make_kwargs or {}) for _ in range(num_envs)]
         self.envs = SubprocVecEnv(thunks) if num_envs > 1 else DummyVecEnv(thunks)
         self.envs.seed(seed)  # worker i gets seed + i
         self.device = torch.device(device)

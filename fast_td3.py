@@ -1,0 +1,934 @@
+"""FastTD3: TD3 scaled up with massively parallel simulation, huge batches and a distributional critic.
+
+Differences from plain TD3 (Fujimoto et al., 2018; CleanRL's td3_continuous_action.py):
+- Thousands of envs step in parallel (one *iteration* = one step of every env, then
+  ``num_updates`` gradient updates), and updates use very large batches (32,768).
+- The twin critics are distributional (C51): each predicts a categorical distribution over
+  ``num_atoms`` fixed returns in [v_min, v_max], trained by cross-entropy against the n-step
+  Bellman target projected onto that support. Clipped double Q picks, per sample, the target
+  critic whose expected value is smaller.
+- Exploration noise has a per-env scale drawn from U[std_min, std_max] ("mixed noise"),
+  redrawn when that env resets, so some envs explore hard while others act almost greedily.
+- n-step returns, a per-env ring replay buffer kept on the training device, running observation
+  normalisation, AdamW with weight decay, optional cosine learning-rate decay.
+- Asymmetric actor-critic: the critic sees the env's privileged observations when it has any.
+- Like the FastTD3 report, no target actor by default (``use_target_actor``): the next action comes
+  from the current actor plus smoothing noise. With tau=0.1 the target critics move quickly, and
+  the report's tuned values were found without one.
+- Speed: bf16 autocast, torch.compile and CUDA graphs (all switchable), no host syncs in the loop
+  except at logging intervals.
+
+Run ``python fast_td3.py --env T1JoystickRough`` (defaults from hparams.yaml; ``--help`` shows
+the values that will run for that env).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import math
+import os
+import random
+import sys
+import time
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+import yaml
+
+from envs import EnvError, check_env_options, make_env, resolve_env
+
+ALGORITHM = "fast_td3"
+HPARAMS_PATH = Path(__file__).resolve().parent / "hparams.yaml"
+
+
+@dataclass(kw_only=True)
+class Args:
+    """Every field's default comes from hparams.yaml (defaults -> suite -> task)."""
+
+    # --- run ---
+    env: str
+    """task: a MuJoCo Playground name (aliases like T1JoystickRough work), an HBLike-*/h1-*/h1hand-*
+    HumanoidBench id, or any gymnasium id"""
+    seed: int
+    """seed of torch, numpy, python and the envs"""
+    num_envs: int
+    """parallel training envs"""
+    num_eval_envs: int
+    """parallel evaluation envs (a separate env instance; each runs one episode per evaluation)"""
+    total_steps: int
+    """environment steps to train for, summed over all envs (iterations = total_steps / num_envs)"""
+    device: Literal["auto", "cpu", "cuda"]
+    """training device; auto picks cuda when available"""
+    out: Optional[str] = None
+    """run directory (config.yaml, metrics.csv, TensorBoard events, checkpoints/); default
+    runs/<env>__fast_td3__<seed>__<time>, or the resumed run's own directory"""
+    resume: Optional[str] = None
+    """checkpoint to continue from; its config is the base and flags given here override it"""
+    log_interval: int
+    """iterations between metrics rows (the only host syncs of the loop)"""
+    eval_interval: int
+    """iterations between evaluations of the deterministic policy (0: only at the end)"""
+    save_interval: int
+    """iterations between checkpoints (one is always written at the end)"""
+    render_interval: int
+    """iterations between MP4 videos of an evaluation episode (0: none)"""
+    compile: Literal["auto", "on", "off"]
+    """torch.compile the update and policy functions; auto: on for CUDA, off for CPU"""
+    amp: Literal["auto", "on", "off"]
+    """bf16 autocast; auto: on for CUDA, off for CPU"""
+    compile_mode: str
+    """torch.compile mode on CUDA ("reduce-overhead" captures CUDA graphs; "default" does not)"""
+    wandb_project: Optional[str]
+    """also log to this Weights & Biases project (needs wandb installed)"""
+
+    # --- env options (a suite that cannot honour one refuses it) ---
+    episode_length: Optional[int]
+    """override the task's episode length in env steps (None: the task's own)"""
+    domain_randomization: bool
+    """Playground: randomise physics per env with the task's domain randomiser"""
+    push_perturbations: bool
+    """Playground: random pushes (T1/G1/Go1 joystick tasks); off as in the report"""
+    tuned_reward: bool
+    """Playground T1/G1: the FastTD3-tuned reward scales (gait figure, sim-to-real)"""
+    physics_impl: str
+    """Playground physics backend: jax (MJX) or warp (needs warp-lang)"""
+    menagerie_path: Optional[str]
+    """MuJoCo Menagerie checkout for robot models (default: $MENAGERIE_PATH)"""
+
+    # --- algorithm ---
+    gamma: float
+    """discount factor"""
+    batch_size: int
+    """transitions per gradient update"""
+    buffer_size: int
+    """replay capacity per env; the buffer holds buffer_size x num_envs transitions on the device"""
+    learning_starts: int
+    """iterations of data collection before the first update"""
+    num_updates: int
+    """critic updates per iteration"""
+    num_steps: int
+    """n of the n-step return (stops at episode ends)"""
+    tau: float
+    """soft target update rate: target <- target + tau (online - target)"""
+    critic_lr: float
+    """critic learning rate at the start"""
+    actor_lr: float
+    """actor learning rate at the start"""
+    critic_lr_end: float
+    """critic learning rate at the end of the cosine decay (equal to critic_lr: constant)"""
+    actor_lr_end: float
+    """actor learning rate at the end of the cosine decay"""
+    weight_decay: float
+    """AdamW weight decay of both optimisers"""
+    max_grad_norm: float
+    """clip gradient norms to this (0: no clipping)"""
+    actor_hidden_dims: tuple[int, ...]
+    """actor MLP widths"""
+    critic_hidden_dims: tuple[int, ...]
+    """critic MLP widths (each of the twin critics)"""
+    actor_init_scale: float
+    """std of the actor's last-layer weights: a small value starts with near-zero actions"""
+    num_atoms: int
+    """atoms of the C51 support"""
+    v_min: float
+    """lowest return on the support (targets below are clamped)"""
+    v_max: float
+    """highest return on the support (targets above are clamped)"""
+    use_cdq: bool
+    """clipped double Q: target from the critic with the smaller expected value (off: the mean)"""
+    reward_normalization: bool
+    """scale rewards by the running std of the discounted return"""
+    obs_normalization: bool
+    """normalise observations by running mean and variance"""
+    policy_frequency: int
+    """one actor update every policy_frequency critic updates"""
+    std_min: float
+    """lower end of the per-env exploration noise scale"""
+    std_max: float
+    """upper end of the per-env exploration noise scale"""
+    policy_noise: float
+    """std of the target policy smoothing noise"""
+    noise_clip: float
+    """target policy smoothing noise is clipped to +-noise_clip"""
+    use_target_actor: bool
+    """next actions from a soft-updated target actor (plain TD3) instead of the current actor"""
+
+
+# ----------------------------------------------------------------------------------------------
+# Configuration: hparams.yaml layers, then the command line; bad input stops before any output.
+# ----------------------------------------------------------------------------------------------
+
+
+class ConfigError(ValueError):
+    """Bad hyperparameters or checkpoint; the message names the problem and the fix."""
+
+
+def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
+    """Merges defaults -> suites.<suite> -> tasks.<env> for this script (see hparams.yaml)."""
+    path = path or HPARAMS_PATH
+    with open(path) as f:
+        spec = yaml.safe_load(f)
+    script_names = {"fast_td3", "fast_sac", "ppo"}
+    fields = {f.name for f in dataclasses.fields(Args)}
+    config: dict = {}
+    layers = [("defaults", spec.get("defaults", {})), (f"suites.{suite}", spec.get("suites", {}).get(suite))]
+    layers.append((f"tasks.{env_name}", spec.get("tasks", {}).get(env_name)))
+    for where, layer in layers:
+        for key, value in (layer or {}).items():
+            if key == ALGORITHM:
+                unknown = sorted(set(value) - fields)
+                if unknown:
+                    raise ConfigError(f"{path.name}: {where}.{ALGORITHM} has unknown keys {unknown}; remove them")
+                config.update(value)
+            elif key in fields:
+                config[key] = value
+            elif key not in script_names:
+                # plain keys belong to whichever scripts have them; tests/test_config.py checks that
+                # every plain key is a field of at least one script
+                continue
+    return config
+
+
+def _type_ok(value, hint) -> bool:
+    origin, params = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Union:
+        return any(_type_ok(value, p) for p in params)
+    if origin is Literal:
+        return value in params
+    if origin is tuple:
+        return isinstance(value, (list, tuple)) and all(_type_ok(v, params[0]) for v in value)
+    if hint is type(None):
+        return value is None
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, hint)
+
+
+def check_types(config: dict, source: str) -> dict:
+    hints = typing.get_type_hints(Args)
+    for key, value in config.items():
+        if key not in hints:
+            raise ConfigError(f"{source}: unknown key {key!r}; remove it")
+        if not _type_ok(value, hints[key]):
+            raise ConfigError(f"{source}: {key} must be {hints[key]}, got {value!r}")
+        if typing.get_origin(hints[key]) is tuple:
+            config[key] = tuple(value)
+    missing = [f.name for f in dataclasses.fields(Args) if f.name not in config and f.default is dataclasses.MISSING]
+    if missing:
+        raise ConfigError(f"{source}: no value for {missing}; add them to hparams.yaml")
+    return config
+
+
+def env_options_of(args: Args) -> dict:
+    return dict(
+        episode_length=args.episode_length,
+        domain_randomization=args.domain_randomization,
+        push_perturbations=args.push_perturbations,
+        tuned_reward=args.tuned_reward,
+        physics_impl=args.physics_impl,
+        menagerie_path=args.menagerie_path,
+    )
+
+
+def validate(args: Args) -> None:
+    """Impossible values, each with the fix."""
+    checks = [
+        (args.num_envs > 0, f"--num-envs must be positive, got {args.num_envs}"),
+        (args.num_eval_envs > 0, f"--num-eval-envs must be positive, got {args.num_eval_envs}"),
+        (args.total_steps >= args.num_envs, "--total-steps must cover at least one iteration (>= num_envs)"),
+        (args.buffer_size > 0, f"--buffer-size must be positive, got {args.buffer_size}"),
+        (args.batch_size > 0, f"--batch-size must be positive, got {args.batch_size}"),
+        (
+            args.batch_size <= args.buffer_size * args.num_envs,
+            f"--batch-size {args.batch_size} is larger than the replay buffer holds "
+            f"(buffer_size x num_envs = {args.buffer_size * args.num_envs}); lower it or raise --buffer-size",
+        ),
+        (args.v_min < args.v_max, f"--v-min ({args.v_min}) must be below --v-max ({args.v_max})"),
+        (args.num_atoms >= 2, f"--num-atoms must be at least 2, got {args.num_atoms}"),
+        (args.num_steps >= 1, f"--num-steps must be at least 1, got {args.num_steps}"),
+        (args.num_steps <= args.buffer_size, "--num-steps must not exceed --buffer-size"),
+        (args.num_updates >= 1, f"--num-updates must be at least 1, got {args.num_updates}"),
+        (args.policy_frequency >= 1, f"--policy-frequency must be at least 1, got {args.policy_frequency}"),
+        (0.0 < args.gamma <= 1.0, f"--gamma must be in (0, 1], got {args.gamma}"),
+        (0.0 < args.tau <= 1.0, f"--tau must be in (0, 1], got {args.tau}"),
+        (0.0 <= args.std_min <= args.std_max, "need 0 <= --std-min <= --std-max"),
+        (min(args.critic_lr, args.actor_lr, args.critic_lr_end, args.actor_lr_end) >= 0, "learning rates must be >= 0"),
+        (len(args.actor_hidden_dims) > 0 and len(args.critic_hidden_dims) > 0, "hidden dims must not be empty"),
+        (min(args.log_interval, args.eval_interval, args.save_interval, args.render_interval) >= 0,
+         "intervals must be >= 0"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise ConfigError(message)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda was asked for but torch sees no CUDA device; use --device cpu")
+    check_env_options(args.env, **env_options_of(args))
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as error:  # unreadable, truncated or not a torch file
+        raise ConfigError(f"cannot read checkpoint {path}: {error}; pass a file written by fast_td3.py") from None
+    if not isinstance(checkpoint, dict) or checkpoint.get("algorithm") != ALGORITHM:
+        raise ConfigError(f"{path} is not a fast_td3.py checkpoint; pass a file from <run>/checkpoints/")
+    return checkpoint
+
+
+def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
+    """Resolves hparams.yaml for --env (or the checkpoint's config for --resume), then the CLI.
+
+    Returns the arguments and the loaded checkpoint (None for a fresh run).
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--env")
+    pre.add_argument("--resume")
+    known, _ = pre.parse_known_args(argv)
+    checkpoint = None
+    if known.resume:
+        checkpoint = load_checkpoint(known.resume)
+        base = dict(checkpoint["config"])
+        base["resume"] = known.resume
+    elif known.env:
+        canonical, suite = resolve_env(known.env)
+        base = check_types({**load_layers(canonical, suite), "env": canonical}, HPARAMS_PATH.name)
+    elif any(flag in argv for flag in ("-h", "--help")):
+        base = check_types({**load_layers("", ""), "env": "<required>"}, HPARAMS_PATH.name)
+    else:
+        raise ConfigError("pass --env NAME (for example --env T1JoystickRough) or --resume CHECKPOINT")
+    args = tyro.cli(Args, args=argv, default=Args(**base), prog="fast_td3.py", description=__doc__)
+    if known.env and checkpoint is None:
+        args.env = resolve_env(args.env)[0]
+    validate(args)
+    return args, checkpoint
+
+
+# ----------------------------------------------------------------------------------------------
+# Networks
+# ----------------------------------------------------------------------------------------------
+
+
+class Actor(nn.Module):
+    """Deterministic policy: MLP with ReLU, tanh output in [-1, 1]."""
+
+    def __init__(self, num_obs: int, num_actions: int, hidden_dims: tuple[int, ...], init_scale: float):
+        super().__init__()
+        layers, width = [], num_obs
+        for hidden in hidden_dims:
+            layers += [nn.Linear(width, hidden), nn.ReLU()]
+            width = hidden
+        last = nn.Linear(width, num_actions)
+        # Near-zero initial actions: a humanoid that starts by flailing falls at once.
+        nn.init.normal_(last.weight, 0.0, init_scale)
+        nn.init.zeros_(last.bias)
+        self.net = nn.Sequential(*layers, last, nn.Tanh())
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs)
+
+
+class EnsembleLinear(nn.Module):
+    """``num_members`` independent linear layers evaluated in one batched matmul."""
+
+    def __init__(self, num_members: int, in_features: int, out_features: int):
+        super().__init__()
+        bound = 1.0 / math.sqrt(in_features)  # nn.Linear's default initialisation, per member
+        self.weight = nn.Parameter(torch.empty(num_members, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(num_members, 1, out_features).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # x: [batch, in] (shared by all members) or [members, batch, in] -> [members, batch, out]
+        return torch.matmul(x, self.weight) + self.bias
+
+
+class DistributionalTwinCritic(nn.Module):
+    """Twin C51 critics: logits over ``num_atoms`` returns on a fixed support, for each critic."""
+
+    def __init__(self, num_obs, num_actions, hidden_dims, num_atoms, v_min, v_max, num_critics=2):
+        super().__init__()
+        layers, width = [], num_obs + num_actions
+        for hidden in hidden_dims:
+            layers += [EnsembleLinear(num_critics, width, hidden), nn.ReLU()]
+            width = hidden
+        self.net = nn.Sequential(*layers, EnsembleLinear(num_critics, width, num_atoms))
+        self.register_buffer("support", torch.linspace(v_min, v_max, num_atoms))
+
+    def forward(self, critic_obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Returns logits [num_critics, batch, num_atoms]."""
+        return self.net(torch.cat([critic_obs, actions], dim=-1))
+
+    def expected_value(self, logits: torch.Tensor) -> torch.Tensor:
+        return (torch.softmax(logits.float(), dim=-1) * self.support).sum(-1)
+
+
+def project_distribution(
+    next_probs: torch.Tensor,
+    rewards: torch.Tensor,
+    bootstrap: torch.Tensor,
+    discount: torch.Tensor,
+    v_min: float,
+    v_max: float,
+) -> torch.Tensor:
+    """C51 projection of r + bootstrap * discount * z onto the fixed support.
+
+    next_probs [batch, num_atoms]; rewards, bootstrap (0/1), discount [batch]. Each atom's mass is
+    split between the two support points around its target in proportion to closeness; targets
+    outside [v_min, v_max] are clamped onto the end points. Total mass is conserved exactly.
+    """
+    num_atoms = next_probs.shape[-1]
+    delta_z = (v_max - v_min) / (num_atoms - 1)
+    support = torch.linspace(v_min, v_max, num_atoms, device=next_probs.device)
+    target_z = rewards.unsqueeze(-1) + (bootstrap * discount).unsqueeze(-1) * support
+    position = ((target_z.clamp(v_min, v_max) - v_min) / delta_z).clamp(0, num_atoms - 1)
+    # lower is at most num_atoms - 2 so that lower + 1 always exists; an atom that lands exactly on
+    # a support point then gives all its mass to one of the two (weight 1 and 0), none is lost.
+    lower = position.floor().clamp(max=num_atoms - 2)
+    upper_weight = position - lower
+    lower_index = lower.long()
+    projected = torch.zeros_like(next_probs)
+    projected.scatter_add_(-1, lower_index, next_probs * (1.0 - upper_weight))
+    projected.scatter_add_(-1, lower_index + 1, next_probs * upper_weight)
+    return projected
+
+
+# ----------------------------------------------------------------------------------------------
+# Replay, normalisation, exploration
+# ----------------------------------------------------------------------------------------------
+
+
+class ReplayBuffer:
+    """Per-env ring buffers on the training device, sampled as n-step transitions.
+
+    Each env has its own ring of ``capacity`` steps, all written together once per iteration, so
+    consecutive slots of one env's ring are consecutive steps of that env. A sample picks an env
+    and a start step whose n-step window is already written, sums discounted rewards up to the
+    first episode end in the window, and bootstraps from the next observation stored at the
+    window's last step (the final observation of a finished episode, never the next episode's
+    first one), except where that episode terminated.
+    """
+
+    def __init__(self, num_envs, capacity, num_obs, num_critic_obs, num_actions, device):
+        self.num_envs, self.capacity, self.device = num_envs, capacity, torch.device(device)
+        shape = (num_envs, capacity)
+        self.obs = torch.zeros(*shape, num_obs, device=device)
+        self.critic_obs = torch.zeros(*shape, num_critic_obs, device=device)
+        self.next_obs = torch.zeros(*shape, num_obs, device=device)
+        self.next_critic_obs = torch.zeros(*shape, num_critic_obs, device=device)
+        self.actions = torch.zeros(*shape, num_actions, device=device)
+        self.rewards = torch.zeros(*shape, device=device)
+        self.dones = torch.zeros(*shape, dtype=torch.bool, device=device)
+        self.terminations = torch.zeros(*shape, dtype=torch.bool, device=device)
+        self.steps_written = 0  # per env; a host counter, so sampling needs no device sync
+
+    def extend(self, obs, critic_obs, actions, rewards, dones, time_outs, next_obs, next_critic_obs):
+        slot = self.steps_written % self.capacity
+        self.obs[:, slot] = obs
+        self.critic_obs[:, slot] = critic_obs
+        self.actions[:, slot] = actions
+        self.rewards[:, slot] = rewards
+        self.dones[:, slot] = dones
+        self.terminations[:, slot] = dones & ~time_outs
+        self.next_obs[:, slot] = next_obs
+        self.next_critic_obs[:, slot] = next_critic_obs
+        self.steps_written += 1
+
+    def sample(self, batch_size: int, num_steps: int, gamma: float) -> dict[str, torch.Tensor]:
+        oldest = max(0, self.steps_written - self.capacity)
+        num_starts = self.steps_written - oldest - num_steps + 1
+        assert num_starts > 0, "sample() before num_steps iterations were written"
+        env = torch.randint(0, self.num_envs, (batch_size,), device=self.device)
+        start = torch.randint(oldest, oldest + num_starts, (batch_size,), device=self.device)
+        window = (start.unsqueeze(1) + torch.arange(num_steps, device=self.device)) % self.capacity
+        env_rows = env.unsqueeze(1)
+        dones = self.dones[env_rows, window]  # [batch, n]
+        # step k counts while no episode ended at steps 0..k-1 of the window
+        alive = (dones.cumsum(1) - dones.long()) == 0
+        discounts = gamma ** torch.arange(num_steps, device=self.device, dtype=torch.float32)
+        rewards = (self.rewards[env_rows, window] * alive * discounts).sum(1)
+        last = torch.where(dones.any(1), dones.long().argmax(1), num_steps - 1)  # first done, else n-1
+        last_slot = window.gather(1, last.unsqueeze(1)).squeeze(1)
+        first_slot = window[:, 0]
+        return {
+            "obs": self.obs[env, first_slot],
+            "critic_obs": self.critic_obs[env, first_slot],
+            "actions": self.actions[env, first_slot],
+            "rewards": rewards,
+            "next_obs": self.next_obs[env, last_slot],
+            "next_critic_obs": self.next_critic_obs[env, last_slot],
+            "bootstrap": (~self.terminations[env, last_slot]).float(),
+            "discount": gamma ** (last + 1).float(),
+        }
+
+
+class RunningNorm(nn.Module):
+    """Running mean and variance over all observations seen (Chan et al.'s parallel update)."""
+
+    def __init__(self, size: int, eps: float = 1e-2):
+        super().__init__()
+        self.eps = eps
+        self.register_buffer("mean", torch.zeros(size))
+        self.register_buffer("var", torch.ones(size))
+        self.register_buffer("count", torch.zeros(()))
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        batch_mean, batch_var, n = x.mean(0), x.var(0, unbiased=False), x.shape[0]
+        total = self.count + n
+        delta = batch_mean - self.mean
+        self.var.copy_((self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total)
+        self.mean.add_(delta * n / total)
+        self.count.copy_(total)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / (self.var.sqrt() + self.eps)
+
+
+class RewardScale(nn.Module):
+    """Reward scale 1 / std of the running discounted return (optional reward normalisation)."""
+
+    def __init__(self, num_envs: int, gamma: float, eps: float = 1e-8):
+        super().__init__()
+        self.gamma, self.eps = gamma, eps
+        self.return_stats = RunningNorm(1)
+        self.register_buffer("discounted_return", torch.zeros(num_envs))
+
+    @torch.no_grad()
+    def update(self, rewards: torch.Tensor, dones: torch.Tensor) -> None:
+        self.discounted_return.mul_(self.gamma).add_(rewards)
+        self.return_stats.update(self.discounted_return.unsqueeze(1))
+        self.discounted_return.masked_fill_(dones, 0.0)
+
+    def forward(self, rewards: torch.Tensor) -> torch.Tensor:
+        return rewards / (self.return_stats.var.sqrt() + self.eps)
+
+
+class ExplorationNoise(nn.Module):
+    """Gaussian action noise with a per-env scale ~ U[std_min, std_max], redrawn at env resets."""
+
+    def __init__(self, num_envs: int, std_min: float, std_max: float, device):
+        super().__init__()
+        self.std_min, self.std_max = std_min, std_max
+        self.register_buffer("scales", self._draw(num_envs, device))
+
+    def _draw(self, count: int, device) -> torch.Tensor:
+        return torch.empty(count, 1, device=device).uniform_(self.std_min, self.std_max)
+
+    def redraw(self, dones: torch.Tensor) -> None:
+        fresh = self._draw(self.scales.shape[0], self.scales.device)
+        self.scales.copy_(torch.where(dones.unsqueeze(1), fresh, self.scales))
+
+    def forward(self, actions: torch.Tensor) -> torch.Tensor:
+        return (actions + torch.randn_like(actions) * self.scales).clamp(-1.0, 1.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# The agent: networks, optimisers and the update functions
+# ----------------------------------------------------------------------------------------------
+
+
+class FastTD3(nn.Module):
+    def __init__(self, args: Args, num_obs: int, num_critic_obs: int, num_actions: int, device):
+        super().__init__()
+        self.args = args
+        self.actor = Actor(num_obs, num_actions, args.actor_hidden_dims, args.actor_init_scale)
+        self.target_actor = Actor(num_obs, num_actions, args.actor_hidden_dims, args.actor_init_scale)
+        critic_shape = (num_critic_obs, num_actions, args.critic_hidden_dims, args.num_atoms, args.v_min, args.v_max)
+        self.critic = DistributionalTwinCritic(*critic_shape)
+        self.target_critic = DistributionalTwinCritic(*critic_shape)
+        self.target_actor.load_state_dict(self.actor.state_dict())
+        self.target_critic.load_state_dict(self.critic.state_dict())
+        self.target_actor.requires_grad_(False)
+        self.target_critic.requires_grad_(False)
+        self.obs_norm = RunningNorm(num_obs)
+        self.critic_obs_norm = RunningNorm(num_critic_obs)
+        self.reward_scale = RewardScale(args.num_envs, args.gamma)
+        self.to(device)
+        on_cuda = torch.device(device).type == "cuda"
+        # lr as a tensor so a schedule can change it without recompiling or re-capturing graphs;
+        # capturable/fused AdamW keeps the step on the GPU (CUDA-graph safe).
+        optim = dict(weight_decay=args.weight_decay, capturable=on_cuda, fused=on_cuda)
+        self.critic_optimizer = torch.optim.AdamW(
+            self.critic.parameters(), lr=torch.tensor(args.critic_lr, device=device), **optim
+        )
+        self.actor_optimizer = torch.optim.AdamW(
+            self.actor.parameters(), lr=torch.tensor(args.actor_lr, device=device), **optim
+        )
+        self.autocast = dict(device_type=torch.device(device).type, dtype=torch.bfloat16, enabled=False)
+
+    def normalize(self, obs: torch.Tensor, critic_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if not self.args.obs_normalization:
+            return obs, critic_obs
+        return self.obs_norm(obs), self.critic_obs_norm(critic_obs)
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        """Deterministic action for normalised observations (evaluation; exploration adds noise)."""
+        with torch.autocast(**self.autocast):
+            return self.actor(obs).float()
+
+    def update_critic(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        args = self.args
+        obs, critic_obs = self.normalize(batch["obs"], batch["critic_obs"])
+        next_obs, next_critic_obs = self.normalize(batch["next_obs"], batch["next_critic_obs"])
+        rewards = self.reward_scale(batch["rewards"]) if args.reward_normalization else batch["rewards"]
+        with torch.no_grad(), torch.autocast(**self.autocast):
+            policy = self.target_actor if args.use_target_actor else self.actor
+            next_actions = policy(next_obs)
+            smoothing = (torch.randn_like(next_actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
+            next_actions = (next_actions + smoothing).clamp(-1.0, 1.0)
+            next_probs = torch.softmax(self.target_critic(next_critic_obs, next_actions).float(), dim=-1)
+            if args.use_cdq:
+                next_values = (next_probs * self.target_critic.support).sum(-1)  # [2, batch]
+                first_is_lower = (next_values[0] < next_values[1]).unsqueeze(-1)
+                next_probs = torch.where(first_is_lower, next_probs[0], next_probs[1])
+            else:
+                next_probs = next_probs.mean(0)
+            target = project_distribution(
+                next_probs, rewards, batch["bootstrap"], batch["discount"], args.v_min, args.v_max
+            )
+        with torch.autocast(**self.autocast):
+            logits = self.critic(critic_obs, batch["actions"])
+        log_probs = torch.log_softmax(logits.float(), dim=-1)
+        # cross-entropy to the projected target, averaged over the batch, summed over both critics
+        critic_loss = -(target * log_probs).sum(-1).mean(-1).sum()
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        grad_norm = self._clip(self.critic)
+        self.critic_optimizer.step()
+        q_values = (log_probs.detach().exp() * self.critic.support).sum(-1)
+        return {"critic_loss": critic_loss.detach(), "q_mean": q_values.mean(), "critic_grad_norm": grad_norm}
+
+    def update_actor(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        obs, critic_obs = self.normalize(batch["obs"], batch["critic_obs"])
+        # The critic is a constant here: calling it with detached parameters keeps the actor loss
+        # from computing (and then discarding) gradients of the critic's weights.
+        frozen_critic = {name: p.detach() for name, p in self.critic.named_parameters()}
+        with torch.autocast(**self.autocast):
+            actions = self.actor(obs)
+            logits = torch.func.functional_call(self.critic, frozen_critic, (critic_obs, actions))
+        values = self.critic.expected_value(logits)
+        q_value = values.min(0).values if self.args.use_cdq else values.mean(0)
+        actor_loss = -q_value.mean()
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        grad_norm = self._clip(self.actor)
+        self.actor_optimizer.step()
+        return {"actor_loss": actor_loss.detach(), "actor_grad_norm": grad_norm}
+
+    def _clip(self, module: nn.Module) -> torch.Tensor:
+        max_norm = self.args.max_grad_norm if self.args.max_grad_norm > 0 else float("inf")
+        return nn.utils.clip_grad_norm_(module.parameters(), max_norm).detach()
+
+    @torch.no_grad()
+    def soft_update(self, actor_too: bool) -> None:
+        # target <- target + tau * (online - target), one fused kernel per parameter group
+        pairs = [(self.target_critic, self.critic)] + ([(self.target_actor, self.actor)] if actor_too else [])
+        for target, online in pairs:
+            torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), self.args.tau)
+
+    def set_learning_rates(self, progress: float) -> None:
+        """Cosine decay from *_lr at progress 0 to *_lr_end at progress 1."""
+        weight = 0.5 * (1.0 + math.cos(math.pi * min(max(progress, 0.0), 1.0)))
+        for optimizer, start, end in (
+            (self.critic_optimizer, self.args.critic_lr, self.args.critic_lr_end),
+            (self.actor_optimizer, self.args.actor_lr, self.args.actor_lr_end),
+        ):
+            for group in optimizer.param_groups:
+                group["lr"].fill_(end + (start - end) * weight)
+
+    def full_state(self) -> dict:
+        return {
+            "modules": self.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+        }
+
+    def load_full_state(self, state: dict) -> None:
+        self.load_state_dict(state["modules"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+
+
+# ----------------------------------------------------------------------------------------------
+# Run directory: metrics (CSV + TensorBoard + optional wandb), checkpoints, videos
+# ----------------------------------------------------------------------------------------------
+
+
+class MetricsLogger:
+    """One row per log call to metrics.csv (columns fixed by the first row), TensorBoard, wandb."""
+
+    def __init__(self, run_dir: Path, args: Args):
+        self.csv_path = run_dir / "metrics.csv"
+        self.columns: list[str] | None = None
+        if self.csv_path.exists():  # a resumed run appends under its existing header
+            with open(self.csv_path) as f:
+                self.columns = next(csv.reader(f), None)
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.tensorboard = SummaryWriter(str(run_dir))
+        self.wandb = None
+        if args.wandb_project:
+            import wandb
+
+            self.wandb = wandb.init(project=args.wandb_project, config=dataclasses.asdict(args), dir=str(run_dir))
+
+    def log(self, row: dict[str, float]) -> None:
+        if self.columns is None:
+            self.columns = list(row)
+            with open(self.csv_path, "w", newline="") as f:
+                csv.writer(f).writerow(self.columns)
+        with open(self.csv_path, "a", newline="") as f:
+            csv.DictWriter(f, self.columns, extrasaction="ignore").writerow(row)
+        for key, value in row.items():
+            if key != "env_steps" and isinstance(value, (int, float)) and math.isfinite(value):
+                self.tensorboard.add_scalar(key, value, row["env_steps"])
+        if self.wandb is not None:
+            self.wandb.log(row, step=int(row["env_steps"]))
+
+    def close(self) -> None:
+        self.tensorboard.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
+def save_checkpoint(path: Path, agent: FastTD3, noise: ExplorationNoise, args: Args, counters: dict) -> None:
+    """Everything needed to resume except the replay buffer (gigabytes on the GPU: a resumed run
+    refills it for learning_starts iterations). Written to a temporary file, then renamed, so a
+    crash mid-write never leaves a truncated checkpoint behind."""
+    state = {
+        "algorithm": ALGORITHM,
+        "config": dataclasses.asdict(args),
+        "agent": agent.full_state(),
+        "noise_scales": noise.scales,
+        "counters": counters,
+        "rng": {
+            "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+            "numpy": np.random.get_state(),
+            "python": random.getstate(),
+        },
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def restore_rng(rng: dict) -> None:
+    torch.set_rng_state(rng["torch"])
+    if rng["cuda"] is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(rng["cuda"])
+    np.random.set_state(rng["numpy"])
+    random.setstate(rng["python"])
+
+
+def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
+    try:
+        import imageio.v2 as imageio
+
+        imageio.mimwrite(path, frames, fps=fps, macro_block_size=1)
+    except Exception as error:  # no imageio / ffmpeg: a notice, not a crash
+        print(f"video skipped: cannot write {path.name} ({error}); pip install 'imageio[ffmpeg]'")
+
+
+@torch.no_grad()
+def evaluate(agent: FastTD3, eval_envs, record: bool) -> tuple[float, float, list[np.ndarray]]:
+    """Runs every eval env for one episode with the deterministic policy; returns the mean return,
+    the mean length and (if ``record``) the frames of eval env 0."""
+    obs, critic_obs = eval_envs.reset()
+    finished = torch.zeros(eval_envs.num_envs, dtype=torch.bool, device=obs.device)
+    returns = torch.zeros(eval_envs.num_envs, device=obs.device)
+    lengths = torch.zeros(eval_envs.num_envs, device=obs.device)
+    frames: list[np.ndarray] = []
+    # envs with no time limit would never finish: cap them at 1000 steps
+    for _ in range(eval_envs.max_episode_length or 1000):
+        if record:
+            try:
+                frames.append(eval_envs.render())
+            except NotImplementedError as reason:
+                print(f"video skipped: {reason}")
+                record, frames = False, []
+        actions = agent.act(agent.normalize(obs, critic_obs)[0])
+        obs, _, dones, infos = eval_envs.step(actions)
+        newly_done = dones & ~finished
+        returns = torch.where(newly_done, infos["episode_return"], returns)
+        lengths = torch.where(newly_done, infos["episode_length"].float(), lengths)
+        finished |= dones
+        critic_obs = infos["critic_obs"]
+        if finished.all():
+            break
+    # envs still running at the cap count with their return so far
+    returns = torch.where(finished, returns, infos["episode_return"])
+    return returns.mean().item(), lengths.mean().item(), frames
+
+
+# ----------------------------------------------------------------------------------------------
+# Training
+# ----------------------------------------------------------------------------------------------
+
+
+def train(args: Args, checkpoint: dict | None = None) -> dict:
+    """Trains and returns the last logged metrics row."""
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          ("cpu" if args.device == "auto" else args.device))
+    on_cuda = device.type == "cuda"
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    env_options = env_options_of(args)
+    envs = make_env(args.env, args.num_envs, args.seed, device, **env_options)
+    # Evaluation never runs on the training envs: their episodes and noise scales would be cut.
+    eval_envs = make_env(
+        args.env, args.num_eval_envs, args.seed + 10_000, device, render=args.render_interval > 0, **env_options
+    )
+
+    agent = FastTD3(args, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
+    noise = ExplorationNoise(args.num_envs, args.std_min, args.std_max, device)
+    buffer = ReplayBuffer(args.num_envs, args.buffer_size, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
+    counters = {"iteration": 0, "updates": 0, "wall_time_s": 0.0}
+    if checkpoint is not None:
+        agent.load_full_state(checkpoint["agent"])
+        noise.scales.copy_(checkpoint["noise_scales"])
+        counters.update(checkpoint["counters"])
+        restore_rng(checkpoint["rng"])
+    total_iterations = max(1, args.total_steps // args.num_envs)
+
+    # --- speed switches, applied once the functions exist ---
+    use_amp = args.amp == "on" or (args.amp == "auto" and on_cuda)
+    agent.autocast["enabled"] = use_amp
+    update_critic, update_actor = agent.update_critic, agent.update_actor
+    policy = agent.act
+    if args.compile == "on" or (args.compile == "auto" and on_cuda):
+        mode = args.compile_mode if on_cuda else None
+        update_critic = torch.compile(update_critic, mode=mode)
+        update_actor = torch.compile(update_actor, mode=mode)
+        policy = torch.compile(policy, mode=mode)
+
+    run_dir = Path(args.out) if args.out else (
+        Path(args.resume).resolve().parent.parent if args.resume
+        else Path("runs") / f"{args.env}__{ALGORITHM}__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
+    )
+    (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+    with open(run_dir / "config.yaml", "w") as f:
+        yaml.safe_dump({k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(args).items()}, f)
+    logger = MetricsLogger(run_dir, args)
+    print(f"{ALGORITHM}: {args.env} on {device}, {args.num_envs} envs, {total_iterations} iterations -> {run_dir}")
+
+    from tqdm import tqdm
+
+    progress = tqdm(total=total_iterations * args.num_envs, initial=counters["iteration"] * args.num_envs,
+                    unit="step", unit_scale=True, dynamic_ncols=True, mininterval=1.0)
+    obs, critic_obs = envs.reset()
+    # Episode statistics accumulate on the device and are read only at logging time.
+    episode_return_sum = torch.zeros((), device=device)
+    episode_length_sum = torch.zeros((), device=device)
+    episode_count = torch.zeros((), device=device)
+    update_metrics: dict[str, torch.Tensor] = {}
+    row: dict[str, float] = {}
+    last_eval = (float("nan"), float("nan"))
+    interval_start, interval_iterations = time.perf_counter(), 0
+    first_update_iteration = counters["iteration"] + max(args.learning_starts, args.num_steps)
+
+    def checkpoint_now(name: str) -> None:
+        save_checkpoint(run_dir / "checkpoints" / name, agent, noise, args, dict(counters))
+
+    while counters["iteration"] < total_iterations:
+        iteration_start = time.perf_counter()  # wall time counts everything: updates, evals, saves
+        iteration = counters["iteration"]
+        with torch.no_grad():
+            if args.obs_normalization:
+                agent.obs_norm.update(obs)
+                agent.critic_obs_norm.update(critic_obs)
+            actions = noise(policy(agent.normalize(obs, critic_obs)[0]))
+        next_obs, rewards, dones, infos = envs.step(actions)
+        buffer.extend(obs, critic_obs, actions, rewards, dones, infos["time_outs"],
+                      infos["final_obs"], infos["final_critic_obs"])
+        if args.reward_normalization:
+            agent.reward_scale.update(rewards, dones)
+        noise.redraw(dones)
+        episode_return_sum += (infos["episode_return"] * dones).sum()
+        episode_length_sum += (infos["episode_length"] * dones).sum()
+        episode_count += dones.sum()
+        obs, critic_obs = next_obs, infos["critic_obs"]
+
+        if iteration >= first_update_iteration:
+            for _ in range(args.num_updates):
+                batch = buffer.sample(args.batch_size, args.num_steps, args.gamma)
+                if on_cuda:
+                    torch.compiler.cudagraph_mark_step_begin()
+                # clone: CUDA-graph outputs are overwritten by the next replay
+                update_metrics.update({k: v.clone() for k, v in update_critic(batch).items()})
+                counters["updates"] += 1
+                actor_step = counters["updates"] % args.policy_frequency == 0
+                if actor_step:
+                    update_metrics.update({k: v.clone() for k, v in update_actor(batch).items()})
+                agent.soft_update(actor_too=actor_step and args.use_target_actor)
+            agent.set_learning_rates(iteration / total_iterations)
+        counters["iteration"] = iteration = iteration + 1
+        progress.update(args.num_envs)
+        interval_iterations += 1
+
+        done_training = iteration >= total_iterations
+        if args.eval_interval and iteration % args.eval_interval == 0 or done_training:
+            record = bool(args.render_interval) and (iteration % args.render_interval == 0 or done_training)
+            eval_return, eval_length, frames = evaluate(agent, eval_envs, record)
+            last_eval = (eval_return, eval_length)
+            if frames:
+                write_video(run_dir / f"eval_{iteration * args.num_envs}.mp4", frames, fps=50)
+        if args.log_interval and iteration % args.log_interval == 0 or done_training or (
+            args.eval_interval and iteration % args.eval_interval == 0
+        ):
+            elapsed = time.perf_counter() - interval_start
+            count = episode_count.item()
+            row = {
+                "env_steps": iteration * args.num_envs,
+                "iteration": iteration,
+                "wall_time_s": counters["wall_time_s"] + time.perf_counter() - iteration_start,
+                "env_steps_per_s": interval_iterations * args.num_envs / max(elapsed, 1e-9),
+                "train_return": episode_return_sum.item() / count if count else float("nan"),
+                "train_length": episode_length_sum.item() / count if count else float("nan"),
+                "eval_return": last_eval[0],
+                "eval_length": last_eval[1],
+                **{k: v.item() for k, v in update_metrics.items()},
+                "critic_lr": agent.critic_optimizer.param_groups[0]["lr"].item(),
+                "actor_lr": agent.actor_optimizer.param_groups[0]["lr"].item(),
+                **{f"env/{k}": v.float().mean().item() for k, v in infos["log"].items()},
+            }
+            logger.log(row)
+            progress.set_postfix(ret=f"{row['train_return']:.3g}", eval=f"{last_eval[0]:.3g}")
+            last_eval = (float("nan"), float("nan"))
+            episode_return_sum.zero_(), episode_length_sum.zero_(), episode_count.zero_()
+            interval_start, interval_iterations = time.perf_counter(), 0
+        if args.save_interval and iteration % args.save_interval == 0 and not done_training:
+            checkpoint_now(f"step_{iteration * args.num_envs}.pt")
+        counters["wall_time_s"] += time.perf_counter() - iteration_start
+    checkpoint_now("final.pt")
+    progress.close()
+    logger.close()
+    envs.close()
+    eval_envs.close()
+    return row
+
+
+def main(argv: list[str] | None = None) -> dict:
+    try:
+        args, checkpoint = parse_args(argv)
+    except (ConfigError, EnvError) as error:
+        sys.exit(f"fast_td3.py: error: {error}")
+    return train(args, checkpoint)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,163 @@
+# Hyperparameters for fast_td3.py, fast_sac.py and ppo_baseline.py: the single source of defaults.
+#
+# Layers, later wins:  defaults  ->  suites.<suite>  ->  tasks.<task>  ->  command line.
+# The suite of a task is "playground", "humanoidbench" (HBLike-*, h1-*, h1hand-*) or "gymnasium".
+# Inside any layer, a mapping under a script's name (fast_td3, fast_sac, ppo) applies to that
+# script only; plain keys apply to every script that has a field of that name.
+# Each key is documented in the Args dataclass of the script that reads it (`--help` shows it).
+#
+# Units: an *iteration* is one step of every env followed by the script's gradient updates.
+# total_steps counts environment steps summed over all envs (= iterations x num_envs); intervals
+# and learning_starts count iterations, as in the FastTD3 report, so that they do not change when
+# num_envs does. Tuned values: ../shared/reference/HPARAMS.md (the FastTD3 report's release).
+
+defaults:
+  seed: 1
+  device: auto
+  num_envs: 128
+  num_eval_envs: 16
+  total_steps: 19_200_000        # 150k iterations x 128 envs
+  log_interval: 100
+  eval_interval: 5000
+  save_interval: 5000
+  render_interval: 0             # 0: no videos
+  compile: auto
+  amp: auto
+  compile_mode: reduce-overhead
+  wandb_project: null
+  # env options (a suite that cannot honour one refuses it)
+  episode_length: null
+  domain_randomization: false
+  push_perturbations: false
+  tuned_reward: false
+  physics_impl: jax
+  menagerie_path: null
+  # shared by the off-policy scripts
+  gamma: 0.99
+  obs_normalization: true
+  fast_td3:
+    batch_size: 32768
+    buffer_size: 51200           # per env: replay holds buffer_size x num_envs transitions
+    learning_starts: 10
+    num_updates: 2
+    num_steps: 1
+    tau: 0.1
+    critic_lr: 3.0e-4
+    actor_lr: 3.0e-4
+    critic_lr_end: 3.0e-4
+    actor_lr_end: 3.0e-4
+    weight_decay: 0.1
+    max_grad_norm: 0.0
+    actor_hidden_dims: [512, 256, 128]
+    critic_hidden_dims: [1024, 512, 256]
+    actor_init_scale: 0.01
+    num_atoms: 101
+    v_min: -250.0
+    v_max: 250.0
+    use_cdq: true
+    reward_normalization: false
+    policy_frequency: 2
+    std_min: 0.001
+    std_max: 0.4
+    policy_noise: 0.001
+    noise_clip: 0.5
+    use_target_actor: false
+
+suites:
+  playground:
+    num_envs: 1024
+    num_eval_envs: 1024
+    gamma: 0.97
+    fast_td3:
+      buffer_size: 10240
+      v_min: -10.0
+      v_max: 10.0
+  humanoidbench:
+    num_envs: 128
+    num_eval_envs: 16
+    total_steps: 12_800_000      # 100k iterations x 128 envs
+  gymnasium:
+    num_envs: 16
+    num_eval_envs: 4
+    total_steps: 2_000_000
+    fast_td3:
+      batch_size: 8192
+      buffer_size: 50000
+
+tasks:
+  # --- gymnasium ---
+  Pendulum-v1:                   # a toy that learns in a minute or two on a laptop CPU
+    num_envs: 4
+    num_eval_envs: 4
+    total_steps: 20_000
+    eval_interval: 500
+    log_interval: 250
+    fast_td3:
+      num_updates: 4
+      batch_size: 256
+      actor_hidden_dims: [64, 64]
+      critic_hidden_dims: [64, 64]
+      v_min: -1600.0
+      v_max: 0.0
+  # --- MuJoCo Playground ---
+  T1JoystickFlatTerrain: &humanoid_joystick
+    total_steps: 102_400_000     # 100k iterations x 1024 envs
+  T1JoystickRoughTerrain: *humanoid_joystick
+  G1JoystickFlatTerrain: *humanoid_joystick
+  G1JoystickRoughTerrain: *humanoid_joystick
+  Go1JoystickFlatTerrain: &go1
+    total_steps: 51_200_000      # 50k iterations x 1024 envs
+    fast_td3:
+      num_updates: 8
+      std_min: 0.2
+      std_max: 0.8
+      policy_noise: 0.2
+  Go1JoystickRoughTerrain: *go1
+  Go1Getup: *go1
+  LeapCubeReorient:
+    gamma: 0.99
+    fast_td3:
+      num_steps: 3
+      policy_noise: 0.2
+      v_min: -50.0
+      v_max: 50.0
+      use_cdq: false
+  LeapCubeRotateZAxis:
+    gamma: 0.99
+    fast_td3:
+      num_steps: 1
+      policy_noise: 0.2
+      v_min: -10.0
+      v_max: 10.0
+      use_cdq: false
+  CheetahRun:                    # DM Control; these work for most DMC tasks
+    fast_td3:
+      num_steps: 3
+      v_min: -500.0
+      v_max: 500.0
+      std_min: 0.1
+      policy_noise: 0.1
+  # --- HumanoidBench (h1hand-*: the real package; 128 envs) ---
+  h1hand-reach-v0:
+    fast_td3: {v_min: -2000.0, v_max: 2000.0}
+  h1hand-balance_simple-v0:
+    total_steps: 25_600_000      # 200k iterations
+  h1hand-balance_hard-v0:
+    total_steps: 128_000_000     # 1M iterations
+  h1hand-pole-v0:
+    total_steps: 19_200_000      # 150k iterations
+  h1hand-truck-v0:
+    total_steps: 64_000_000      # 500k iterations
+    fast_td3: {v_min: -1000.0, v_max: 1000.0}
+  h1hand-maze-v0:
+    fast_td3: {v_min: -1000.0, v_max: 1000.0}
+  h1hand-push-v0:
+    total_steps: 128_000_000     # 1M iterations
+    fast_td3: {v_min: -1000.0, v_max: 1000.0}
+  h1hand-basketball-v0:
+    total_steps: 32_000_000      # 250k iterations
+    fast_td3: {v_min: -2000.0, v_max: 2000.0}
+  h1hand-window-v0:
+    total_steps: 32_000_000      # 250k iterations
+  h1hand-package-v0:
+    fast_td3: {v_min: -10000.0, v_max: 10000.0}

@@ -24,7 +24,7 @@ import torch
 
 from envs.base import VecEnv
 
-__all__ = ["EnvError", "VecEnv", "make_env", "resolve_env"]
+__all__ = ["EnvError", "VecEnv", "check_env_options", "make_env", "resolve_env"]
 
 
 class EnvError(ValueError):
@@ -84,6 +84,20 @@ def _refuse_unsupported(suite: str, options: dict[str, Any], supported: set[str]
             )
 
 
+def _supported_options(canonical: str, suite: str) -> set[str]:
+    if suite == "playground":
+        return set(NEUTRAL_OPTIONS)
+    if canonical.startswith("HBLike-"):  # builds its robot from Menagerie's unitree_h1
+        return {"episode_length", "menagerie_path"}
+    return {"episode_length"}
+
+
+def check_env_options(name: str, **options: Any) -> None:
+    """Raises EnvError for an unknown task or an option its suite cannot honour (cheap: no env built)."""
+    canonical, suite = resolve_env(name)
+    _refuse_unsupported(suite, options, _supported_options(canonical, suite))
+
+
 def make_env(
     name: str,
     num_envs: int,
@@ -99,21 +113,17 @@ def make_env(
     simulators with a renderer); options are those of NEUTRAL_OPTIONS.
     """
     canonical, suite = resolve_env(name)
+    _refuse_unsupported(suite, options, _supported_options(canonical, suite))
     if suite == "playground":
         from envs.playground import PlaygroundVecEnv
 
-        _refuse_unsupported(suite, options, set(NEUTRAL_OPTIONS))
         return PlaygroundVecEnv(canonical, num_envs, seed, device, **options)
     from envs import humanoidbench
     from envs.gym_vec import GymVecEnv
 
     make_kwargs: dict[str, Any] = {}
-    if canonical.startswith("HBLike-"):
-        # The HumanoidBench-like suite builds its robot from Menagerie's unitree_h1.
-        _refuse_unsupported(suite, options, {"episode_length", "menagerie_path"})
+    if "menagerie_path" in _supported_options(canonical, suite):
         make_kwargs["menagerie_path"] = options.get("menagerie_path")
-    else:
-        _refuse_unsupported(suite, options, {"episode_length"})
     if humanoidbench.is_humanoidbench_id(canonical):
         humanoidbench.ensure_installed(canonical)
     return GymVecEnv(

@@ -22,13 +22,18 @@ from envs.base import EpisodeTracker, VecEnv
 def _make_single(
     env_id: str, episode_length: int | None, render: bool, make_kwargs: dict
 ) -> Callable[[], gym.Env]:
+    # Resolved here, in the parent: SubprocVecEnv workers start as fresh processes (forkserver or
+    # spawn) that have not run the imports registering lazily-registered ids (envs.hblike,
+    # humanoid_bench); the EnvSpec carries its entry point, so they need no registry entry.
+    env_spec = gym.spec(env_id)
+
     def thunk() -> gym.Env:
         kwargs = dict(make_kwargs)
         if render:
             kwargs["render_mode"] = "rgb_array"
         if episode_length is not None:
             kwargs["max_episode_steps"] = episode_length
-        env = gym.make(env_id, **kwargs)
+        env = gym.make(env_spec, **kwargs)
         if not isinstance(env.action_space, gym.spaces.Box):
             raise ValueError(
                 f"{env_id} has a {type(env.action_space).__name__} action space; "
@@ -86,6 +91,10 @@ class GymVecEnv(VecEnv):
             time_outs_np[i] = infos_list[i].get("TimeLimit.truncated", False)
         obs = self._to_torch(obs_np)
         final_obs = self._to_torch(final_np)
+        # numeric per-step infos (reward terms and the like) become the contract's "log" entries
+        log_keys = [k for k, v in infos_list[0].items() if isinstance(v, (int, float, np.floating))
+                    and not isinstance(v, bool) and k != "TimeLimit.truncated"]
+        log = {k: self._to_torch([info.get(k, np.nan) for info in infos_list]) for k in log_keys}
         rewards = self._to_torch(rewards_np)
         dones = torch.as_tensor(dones_np, device=self.device)
         episode_return, episode_length = self.episodes.update(rewards, dones)
@@ -96,7 +105,7 @@ class GymVecEnv(VecEnv):
             "final_critic_obs": final_obs,
             "episode_return": episode_return,
             "episode_length": episode_length,
-            "log": {},
+            "log": log,
         }
         return obs, rewards, dones, infos
 

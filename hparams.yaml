@@ -62,6 +62,8 @@ defaults:
     policy_noise: 0.001
     noise_clip: 0.5
     use_target_actor: false
+  # fast_sac: (FastSAC's own defaults go here)
+  # ppo: (PPO's own defaults go here)
 
 suites:
   playground:

@@ -32,15 +32,15 @@ import os
 import random
 import sys
 import time
+import types
 import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 import tyro
 import yaml
 
@@ -68,10 +68,10 @@ class Args:
     """environment steps to train for, summed over all envs (iterations = total_steps / num_envs)"""
     device: Literal["auto", "cpu", "cuda"]
     """training device; auto picks cuda when available"""
-    out: Optional[str] = None
+    out: str | None = None
     """run directory (config.yaml, metrics.csv, TensorBoard events, checkpoints/); default
     runs/<env>__fast_td3__<seed>__<time>, or the resumed run's own directory"""
-    resume: Optional[str] = None
+    resume: str | None = None
     """checkpoint to continue from; its config is the base and flags given here override it"""
     log_interval: int
     """iterations between metrics rows (the only host syncs of the loop)"""
@@ -87,11 +87,11 @@ class Args:
     """bf16 autocast; auto: on for CUDA, off for CPU"""
     compile_mode: str
     """torch.compile mode on CUDA ("reduce-overhead" captures CUDA graphs; "default" does not)"""
-    wandb_project: Optional[str]
+    wandb_project: str | None
     """also log to this Weights & Biases project (needs wandb installed)"""
 
     # --- env options (a suite that cannot honour one refuses it) ---
-    episode_length: Optional[int]
+    episode_length: int | None
     """override the task's episode length in env steps (None: the task's own)"""
     domain_randomization: bool
     """Playground: randomise physics per env with the task's domain randomiser"""
@@ -101,7 +101,7 @@ class Args:
     """Playground T1/G1: the FastTD3-tuned reward scales (gait figure, sim-to-real)"""
     physics_impl: str
     """Playground physics backend: jax (MJX) or warp (needs warp-lang)"""
-    menagerie_path: Optional[str]
+    menagerie_path: str | None
     """MuJoCo Menagerie checkout for robot models (default: $MENAGERIE_PATH)"""
 
     # --- algorithm ---
@@ -200,7 +200,7 @@ def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
 
 def _type_ok(value, hint) -> bool:
     origin, params = typing.get_origin(hint), typing.get_args(hint)
-    if origin is typing.Union:
+    if origin in (typing.Union, types.UnionType):
         return any(_type_ok(value, p) for p in params)
     if origin is Literal:
         return value in params

@@ -9,7 +9,7 @@ truncation flag as ``TimeLimit.truncated``; both become the contract's ``final_o
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np

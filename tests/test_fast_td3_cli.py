@@ -1,0 +1,130 @@
+"""fast_td3.py end to end: the run directory, resume, and every bad input stopping early."""
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import fast_td3
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = ["--device", "cpu", "--num-envs", "2", "--num-eval-envs", "2", "--batch-size", "32", "--num-updates", "2",
+        "--actor-hidden-dims", "16", "--critic-hidden-dims", "16", "--num-atoms", "11", "--buffer-size", "500"]
+
+
+def read_rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_run_writes_metrics_and_checkpoint_then_resumes(tmp_path):
+    out = tmp_path / "run"
+    fast_td3.main(["--env", "Pendulum-v1", "--total-steps", "400", "--out", str(out), "--log-interval", "50",
+                   "--eval-interval", "100", *TINY])
+    rows = read_rows(out / "metrics.csv")
+    assert [int(r["env_steps"]) for r in rows] == [100, 200, 300, 400]
+    for key in ("wall_time_s", "eval_return", "critic_loss", "actor_loss", "env_steps_per_s", "q_mean"):
+        assert key in rows[0]
+    assert float(rows[-1]["eval_return"]) < 0  # Pendulum returns are negative: a real evaluation ran
+    assert (out / "config.yaml").exists() and list(out.glob("events.out.tfevents.*"))
+    final = torch.load(out / "checkpoints" / "final.pt", weights_only=False)
+    assert final["counters"]["iteration"] == 200 and final["config"]["total_steps"] == 400
+    assert final["counters"]["updates"] == 2 * (200 - 10)  # num_updates x iterations after learning_starts
+
+    # continue to 600 steps in the same run directory
+    fast_td3.main(["--resume", str(out / "checkpoints" / "final.pt"), "--total-steps", "600"])
+    rows = read_rows(out / "metrics.csv")
+    assert [int(r["env_steps"]) for r in rows] == [100, 200, 300, 400, 500, 600]
+    assert float(rows[-1]["wall_time_s"]) > float(rows[3]["wall_time_s"])  # clock carried over
+    resumed = torch.load(out / "checkpoints" / "final.pt", weights_only=False)
+    assert resumed["counters"]["iteration"] == 300
+    assert resumed["config"]["batch_size"] == 32  # the checkpoint's config, not hparams.yaml's
+    # the buffer refills for learning_starts iterations, then updates continue
+    assert resumed["counters"]["updates"] == final["counters"]["updates"] + 2 * (100 - 10)
+
+
+def test_cli_entry_point_runs_as_a_script(tmp_path):
+    out = tmp_path / "script_run"
+    result = subprocess.run([sys.executable, str(REPO / "fast_td3.py"), "--env", "Pendulum-v1", "--total-steps",
+                             "100", "--out", str(out), *TINY], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert (out / "checkpoints" / "final.pt").exists() and (out / "metrics.csv").exists()
+
+
+def run_bad(argv, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        fast_td3.main(argv)
+    captured = capsys.readouterr()
+    code = exit_info.value.code
+    return code if isinstance(code, str) else captured.err
+
+
+@pytest.mark.parametrize(
+    "extra,message",
+    [
+        (["--num-envs", "0"], "--num-envs must be positive, got 0"),
+        (["--batch-size", "5000", "--buffer-size", "100"],
+         "--batch-size 5000 is larger than the replay buffer holds (buffer_size x num_envs = 400)"),
+        (["--v-min", "5", "--v-max", "5"], "--v-min (5.0) must be below --v-max (5.0)"),
+        (["--num-steps", "0"], "--num-steps must be at least 1, got 0"),
+        (["--domain-randomization"], "--domain-randomization True is not supported by gymnasium envs"),
+    ],
+)
+def test_impossible_values_stop_before_anything_is_written(tmp_path, capsys, extra, message):
+    out = tmp_path / "run"
+    text = run_bad(["--env", "Pendulum-v1", "--num-envs", "4", "--out", str(out), *extra], capsys)
+    assert message in text
+    assert not out.exists()
+
+
+def test_unknown_env_suggests_close_matches(tmp_path, capsys):
+    out = tmp_path / "run"
+    text = run_bad(["--env", "Pendulm-v1", "--out", str(out)], capsys)
+    assert text.startswith("fast_td3.py: error: unknown env 'Pendulm-v1'. Did you mean: Pendulum-v1")
+    assert not out.exists()
+
+
+def test_unknown_flag_and_wrong_type_are_named(tmp_path, capsys):
+    out = tmp_path / "run"
+    text = run_bad(["--env", "Pendulum-v1", "--num-env", "4", "--out", str(out)], capsys)
+    assert "Unrecognized options: --num-env" in text and "--num-envs" in text
+    text = run_bad(["--env", "Pendulum-v1", "--num-envs", "many", "--out", str(out)], capsys)
+    assert "Error parsing --num-envs" in text and "'many'" in text
+    assert not out.exists()
+
+
+def test_bad_hparams_file_entries_are_named(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "run"
+    bad = tmp_path / "hparams.yaml"
+    original = (REPO / "hparams.yaml").read_text()
+    bad.write_text(original.replace("    num_updates: 2\n", "    num_updates: 2\n    num_updatez: 3\n", 1))
+    monkeypatch.setattr(fast_td3, "HPARAMS_PATH", bad)
+    text = run_bad(["--env", "Pendulum-v1", "--out", str(out)], capsys)
+    assert text == "fast_td3.py: error: hparams.yaml: defaults.fast_td3 has unknown keys ['num_updatez']; remove them"
+    bad.write_text(original.replace("  num_envs: 128\n", "  num_envs: lots\n", 1))
+    text = run_bad(["--env", "HalfCheetah-v5", "--out", str(out)], capsys)
+    assert text == "fast_td3.py: error: hparams.yaml: num_envs must be <class 'int'>, got 'lots'"
+    assert not out.exists()
+
+
+def test_corrupt_checkpoint_is_refused_and_left_alone(tmp_path, capsys):
+    bad = tmp_path / "final.pt"
+    bad.write_bytes(b"not a checkpoint at all")
+    text = run_bad(["--resume", str(bad)], capsys)
+    assert text.startswith(f"fast_td3.py: error: cannot read checkpoint {bad}:")
+    assert text.endswith("pass a file written by fast_td3.py")
+    assert bad.read_bytes() == b"not a checkpoint at all"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["final.pt"]
+    other = tmp_path / "other.pt"
+    torch.save({"weights": 1}, other)
+    text = run_bad(["--resume", str(other)], capsys)
+    assert text == f"fast_td3.py: error: {other} is not a fast_td3.py checkpoint; pass a file from <run>/checkpoints/"
+
+
+def test_missing_env_says_what_to_pass(capsys):
+    assert run_bad([], capsys) == (
+        "fast_td3.py: error: pass --env NAME (for example --env T1JoystickRough) or --resume CHECKPOINT"
+    )

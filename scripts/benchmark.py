@@ -1,0 +1,268 @@
+"""Time every piece of a FastTD3 iteration and put each figure next to its hardware floor.
+
+    python scripts/benchmark.py --env T1JoystickFlatTerrain --num-envs 1024 4096 --out bench.json
+
+For each num_envs it times (warm-up first, so every compile is outside the numbers; medians of
+repeats): the env step with random actions, bare physics (``mjx.step`` x substeps on the same
+model and batch; Playground tasks only), policy inference, replay insert, replay sample, critic
+update, actor update and whole iterations (env step + insert + num_updates critic updates + the
+actor updates), with the task's hyperparameters from hparams.yaml (override them as with
+fast_td3.py, after ``--``). Torch-only pieces are timed with CUDA events; pieces that involve JAX
+with a host clock around a device synchronisation, because JAX runs on its own streams.
+
+Floors: arithmetic at the card's bf16 matmul rate measured here, memory traffic at the
+device-to-device copy bandwidth measured here, and the bare physics for the env step. It prints a
+table and writes JSON. On CPU it runs at tiny sizes (the test suite's smoke test).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+import fast_td3
+from envs import make_env
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)  # waits for every stream on the card, JAX's too
+
+
+def time_host(fn, device, repeats: int, warmup: int) -> float:
+    """Median seconds of ``fn()`` between device synchronisations."""
+    for _ in range(warmup):
+        fn()
+    sync(device)
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        sync(device)
+        samples.append(time.perf_counter() - start)
+    return statistics.median(samples)
+
+
+def time_torch(fn, device, repeats: int, warmup: int) -> float:
+    """Median seconds of ``fn()`` by CUDA events (host clock on CPU)."""
+    if device.type != "cuda":
+        return time_host(fn, device, repeats, warmup)
+    for _ in range(warmup):
+        fn()
+    torch.cuda.synchronize(device)
+    samples = []
+    for _ in range(repeats):
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        fn()
+        end.record()
+        end.synchronize()
+        samples.append(start.elapsed_time(end) / 1000.0)
+    return statistics.median(samples)
+
+
+def measure_ceilings(device: torch.device) -> dict[str, float]:
+    """bf16 matmul FLOP/s and copy bandwidth (bytes read + written per second) on this device."""
+    n = 8192 if device.type == "cuda" else 512
+    a = torch.randn(n, n, device=device, dtype=torch.bfloat16)
+    b = torch.randn(n, n, device=device, dtype=torch.bfloat16)
+    matmul = time_torch(lambda: a @ b, device, repeats=10, warmup=3)
+    size = (1 << 28) if device.type == "cuda" else (1 << 22)  # 1 GiB / 16 MiB of float32
+    src = torch.randn(size, device=device)
+    dst = torch.empty_like(src)
+    copy = time_torch(lambda: dst.copy_(src), device, repeats=10, warmup=3)
+    return {"bf16_flops": 2 * n**3 / matmul, "copy_bytes_per_s": 2 * src.numel() * 4 / copy}
+
+
+def mlp_flops(widths: list[int]) -> int:
+    """Multiply-adds x 2 of one forward pass of an MLP with these layer widths, per sample."""
+    return sum(2 * a * b for a, b in zip(widths[:-1], widths[1:]))
+
+
+def bare_physics(envs, repeats: int):
+    """Seconds of ``substeps`` bare mjx.step calls on the env's batch, or None (not Playground)."""
+    if not hasattr(envs, "playground_env"):
+        return None, 0
+    import jax
+    from mujoco import mjx
+
+    task = envs.playground_env
+    substeps = int(getattr(task, "n_substeps", round(task.dt / task.sim_dt))) * getattr(envs, "action_repeat", 1)
+    model, data = task.mjx_model, envs.env_state.data
+
+    @jax.jit
+    def physics(data):
+        step = jax.vmap(mjx.step, in_axes=(None, 0))
+        return jax.lax.fori_loop(0, substeps, lambda _, d: step(model, d), data)
+
+    def run():
+        jax.block_until_ready(physics(data))
+
+    return time_host(run, envs.device, repeats, warmup=2), substeps
+
+
+def benchmark(args: fast_td3.Args, repeats: int) -> dict:
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          ("cpu" if args.device == "auto" else args.device))
+    on_cuda = device.type == "cuda"
+    envs = make_env(args.env, args.num_envs, args.seed, device, **fast_td3.env_options_of(args))
+    agent = fast_td3.FastTD3(args, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
+    agent.autocast["enabled"] = args.amp == "on" or (args.amp == "auto" and on_cuda)
+    buffer = fast_td3.ReplayBuffer(args.num_envs, args.buffer_size, envs.num_obs, envs.num_critic_obs,
+                                   envs.num_actions, device)
+    update_critic, update_actor, policy = agent.update_critic, agent.update_actor, agent.act
+    if args.compile == "on" or (args.compile == "auto" and on_cuda):
+        mode = args.compile_mode if on_cuda else None
+        update_critic = torch.compile(update_critic, mode=mode)
+        update_actor = torch.compile(update_actor, mode=mode)
+        policy = torch.compile(policy, mode=mode)
+
+    obs, critic_obs = envs.reset()
+    random_actions = lambda: torch.rand(args.num_envs, envs.num_actions, device=device) * 2 - 1
+    state = {"obs": obs, "critic_obs": critic_obs}
+
+    def env_step():
+        state["obs"], _, _, infos = envs.step(random_actions())
+        state["critic_obs"] = infos["critic_obs"]
+
+    results = {"env_step": time_host(env_step, device, repeats, warmup=3)}
+    results["bare_physics"], substeps = bare_physics(envs, repeats)
+
+    # fill the buffer enough to sample from
+    fill = max(args.num_steps, min(args.buffer_size, max(8, args.batch_size // args.num_envs)))
+    step_out = {}
+
+    def insert():
+        obs_now = state["obs"]
+        step_out["result"] = envs.step(random_actions())
+        next_obs, rewards, dones, infos = step_out["result"]
+        buffer.extend(obs_now, state["critic_obs"], random_actions(), rewards, dones, infos["time_outs"],
+                      infos["final_obs"], infos["final_critic_obs"])
+        state["obs"], state["critic_obs"] = next_obs, infos["critic_obs"]
+
+    for _ in range(fill):
+        insert()
+    sample_obs = state["obs"]
+    results["policy"] = time_torch(lambda: policy(sample_obs), device, repeats, warmup=3)
+    actions = random_actions()
+    rewards = torch.zeros(args.num_envs, device=device)
+    flags = torch.zeros(args.num_envs, dtype=torch.bool, device=device)
+    results["replay_insert"] = time_torch(
+        lambda: buffer.extend(sample_obs, state["critic_obs"], actions, rewards, flags, flags, sample_obs,
+                              state["critic_obs"]), device, repeats, warmup=3)
+    sample = lambda: buffer.sample(args.batch_size, args.num_steps, args.gamma)
+    results["replay_sample"] = time_torch(sample, device, repeats, warmup=3)
+    batch = sample()
+
+    def critic_step():
+        if on_cuda:
+            torch.compiler.cudagraph_mark_step_begin()
+        return update_critic(batch)
+
+    results["critic_update"] = time_torch(critic_step, device, repeats, warmup=5)
+    results["actor_update"] = time_torch(lambda: update_actor(batch), device, repeats, warmup=5)
+
+    def iteration():
+        with torch.no_grad():
+            actions = policy(agent.normalize(state["obs"], state["critic_obs"])[0])
+        next_obs, rewards, dones, infos = envs.step(actions)
+        buffer.extend(state["obs"], state["critic_obs"], actions, rewards, dones, infos["time_outs"],
+                      infos["final_obs"], infos["final_critic_obs"])
+        state["obs"], state["critic_obs"] = next_obs, infos["critic_obs"]
+        for update in range(args.num_updates):
+            batch = buffer.sample(args.batch_size, args.num_steps, args.gamma)
+            if on_cuda:
+                torch.compiler.cudagraph_mark_step_begin()
+            update_critic(batch)
+            if (update + 1) % args.policy_frequency == 0:
+                update_actor(batch)
+            agent.soft_update(actor_too=False)
+
+    results["iteration"] = time_host(iteration, device, repeats, warmup=3)
+
+    # --- floors ---
+    ceilings = measure_ceilings(device)
+    critic_widths = [envs.num_critic_obs + envs.num_actions, *args.critic_hidden_dims, args.num_atoms]
+    actor_widths = [envs.num_obs, *args.actor_hidden_dims, envs.num_actions]
+    critic_forward = 2 * mlp_flops(critic_widths)  # twin critics
+    actor_forward = mlp_flops(actor_widths)
+    # critic update: next actions, target critics, online critics forward and backward (2x forward)
+    critic_update_flops = args.batch_size * (actor_forward + critic_forward + 3 * critic_forward)
+    # actor update: actor forward+backward, critic forward and backward through its input
+    actor_update_flops = args.batch_size * (3 * actor_forward + 3 * critic_forward)
+    transition_floats = 2 * (envs.num_obs + envs.num_critic_obs) + envs.num_actions + 3
+    sample_bytes = 2 * args.batch_size * transition_floats * 4  # gather: read once, write once
+    insert_bytes = 2 * args.num_envs * transition_floats * 4
+    flop_s, bytes_s = ceilings["bf16_flops"], ceilings["copy_bytes_per_s"]
+    floors = {
+        "env_step": results["bare_physics"],
+        "policy": args.num_envs * actor_forward / flop_s,
+        "replay_insert": insert_bytes / bytes_s,
+        "replay_sample": sample_bytes / bytes_s,
+        "critic_update": critic_update_flops / flop_s,
+        "actor_update": actor_update_flops / flop_s,
+    }
+    updates_floor = args.num_updates * floors["critic_update"] + (
+        args.num_updates // args.policy_frequency) * floors["actor_update"]
+    floors["iteration"] = (results["bare_physics"] or results["env_step"]) + updates_floor
+    envs.close()
+    return {
+        "env": args.env, "num_envs": args.num_envs, "batch_size": args.batch_size, "device": str(device),
+        "card": torch.cuda.get_device_name(device) if on_cuda else "cpu", "substeps": substeps,
+        "seconds": results, "floor_seconds": floors, "ceilings": ceilings,
+        "env_steps_per_s": args.num_envs / results["env_step"],
+        "iterations_per_s": 1.0 / results["iteration"],
+        "training_env_steps_per_s": args.num_envs / results["iteration"],
+    }
+
+
+def table(report: dict) -> str:
+    lines = [f"{report['env']}  num_envs={report['num_envs']}  batch={report['batch_size']}  on {report['card']}",
+             f"{'piece':<15}{'ms':>10}{'floor ms':>10}{'ratio':>8}"]
+    for name, seconds in report["seconds"].items():
+        if seconds is None:
+            continue
+        floor = report["floor_seconds"].get(name)
+        ratio = f"{seconds / floor:8.2f}" if floor else f"{'':>8}"
+        floor_ms = f"{floor * 1e3:10.3f}" if floor else f"{'':>10}"
+        lines.append(f"{name:<15}{seconds * 1e3:10.3f}{floor_ms}{ratio}")
+    lines.append(f"env-steps/s (env only) {report['env_steps_per_s']:,.0f}; "
+                 f"iterations/s {report['iterations_per_s']:.1f} "
+                 f"({report['training_env_steps_per_s']:,.0f} env-steps/s while training)")
+    ceilings = report["ceilings"]
+    lines.append(f"ceilings: bf16 {ceilings['bf16_flops'] / 1e12:.0f} TFLOP/s, copy "
+                 f"{ceilings['copy_bytes_per_s'] / 1e9:.0f} GB/s")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--" in argv:
+        argv, overrides = argv[: argv.index("--")], argv[argv.index("--") + 1:]
+    else:
+        overrides = []
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", required=True)
+    parser.add_argument("--num-envs", type=int, nargs="+", default=[1024])
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--out", type=Path, default=None, help="JSON file for the reports")
+    options = parser.parse_args(argv)
+    reports = []
+    for num_envs in options.num_envs:
+        args, _ = fast_td3.parse_args(["--env", options.env, "--num-envs", str(num_envs), *overrides])
+        report = benchmark(args, options.repeats)
+        print(table(report), flush=True)
+        reports.append(report)
+    if options.out:
+        options.out.write_text(json.dumps(reports, indent=2))
+    return reports
+
+
+if __name__ == "__main__":
+    main()

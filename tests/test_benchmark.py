@@ -1,0 +1,35 @@
+"""scripts/benchmark.py runs end to end at tiny sizes (no timing assertions: speed lives in notes)."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "benchmark.py"
+
+
+def load_benchmark():
+    spec = importlib.util.spec_from_file_location("benchmark", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_benchmark_smoke_on_cpu(tmp_path):
+    benchmark = load_benchmark()
+    out = tmp_path / "bench.json"
+    reports = benchmark.main(["--env", "Pendulum-v1", "--num-envs", "2", "--repeats", "2", "--out", str(out), "--",
+                              "--device", "cpu", "--batch-size", "16", "--buffer-size", "50",
+                              "--actor-hidden-dims", "8", "--critic-hidden-dims", "8", "--num-atoms", "5"])
+    assert json.loads(out.read_text()) == reports
+    report = reports[0]
+    assert report["num_envs"] == 2 and report["card"] == "cpu"
+    pieces = ("env_step", "policy", "replay_insert", "replay_sample", "critic_update", "actor_update", "iteration")
+    for piece in pieces:
+        assert report["seconds"][piece] > 0
+    assert report["seconds"]["bare_physics"] is None  # not a Playground task
+    # the floor of the critic update follows the layer sizes: (3+1) x 8 + 8 x 5 multiply-adds per critic
+    critic_forward = 2 * 2 * (4 * 8 + 8 * 5)
+    actor_forward = 2 * (3 * 8 + 8 * 1)
+    expected_flops = 16 * (actor_forward + 4 * critic_forward)
+    assert abs(report["floor_seconds"]["critic_update"] * report["ceilings"]["bf16_flops"] - expected_flops) < 1e-3
+    assert report["iterations_per_s"] > 0

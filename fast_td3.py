@@ -183,18 +183,15 @@ def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
     layers = [("defaults", spec.get("defaults", {})), (f"suites.{suite}", spec.get("suites", {}).get(suite))]
     layers.append((f"tasks.{env_name}", spec.get("tasks", {}).get(env_name)))
     for where, layer in layers:
-        for key, value in (layer or {}).items():
-            if key == ALGORITHM:
-                unknown = sorted(set(value) - fields)
-                if unknown:
-                    raise ConfigError(f"{path.name}: {where}.{ALGORITHM} has unknown keys {unknown}; remove them")
-                config.update(value)
-            elif key in fields:
-                config[key] = value
-            elif key not in script_names:
-                # plain keys belong to whichever scripts have them; tests/test_config.py checks that
-                # every plain key is a field of at least one script
-                continue
+        layer = layer or {}
+        # plain keys belong to whichever scripts have a field of that name; within a layer this
+        # script's own section wins over them, wherever it stands
+        config.update({k: v for k, v in layer.items() if k in fields and k not in script_names})
+        section = layer.get(ALGORITHM) or {}
+        unknown = sorted(set(section) - fields)
+        if unknown:
+            raise ConfigError(f"{path.name}: {where}.{ALGORITHM} has unknown keys {unknown}; remove them")
+        config.update(section)
     return config
 
 
@@ -226,7 +223,8 @@ def check_types(config: dict, source: str) -> dict:
             config[key] = tuple(value)
     missing = [f.name for f in dataclasses.fields(Args) if f.name not in config and f.default is dataclasses.MISSING]
     if missing:
-        raise ConfigError(f"{source}: no value for {missing}; add them to hparams.yaml")
+        raise ConfigError(f"{source}: no value for {missing}; "
+                          + ("add them to hparams.yaml" if source == HPARAMS_PATH.name else "pass them as flags"))
     return config
 
 
@@ -276,6 +274,10 @@ def validate(args: Args) -> None:
     check_env_options(args.env, **env_options_of(args))
 
 
+# What the networks' and normalisers' shapes depend on: a resumed run must keep them.
+FIXED_ON_RESUME = ("env", "actor_hidden_dims", "critic_hidden_dims", "num_atoms", "v_min", "v_max")
+
+
 def load_checkpoint(path: str | Path) -> dict:
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=False)
@@ -299,7 +301,8 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
     checkpoint = None
     if known.resume:
         checkpoint = load_checkpoint(known.resume)
-        base = dict(checkpoint["config"])
+        # a checkpoint from another version of this file may lack or rename fields
+        base = check_types(dict(checkpoint["config"]), f"checkpoint {known.resume}")
         base["resume"] = known.resume
     elif known.env:
         canonical, suite = resolve_env(known.env)
@@ -309,8 +312,14 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
     else:
         raise ConfigError("pass --env NAME (for example --env T1JoystickRough) or --resume CHECKPOINT")
     args = tyro.cli(Args, args=argv, default=Args(**base), prog="fast_td3.py", description=__doc__)
-    if known.env and checkpoint is None:
+    if known.env:
         args.env = resolve_env(args.env)[0]
+    if checkpoint is not None:
+        for key in FIXED_ON_RESUME:
+            if getattr(args, key) != base[key]:
+                saved = list(base[key]) if isinstance(base[key], tuple) else base[key]
+                raise ConfigError(f"--{key.replace('_', '-')} cannot change on resume (the checkpoint has "
+                                  f"{saved}); start a new run instead")
     validate(args)
     return args, checkpoint
 
@@ -502,7 +511,9 @@ class RewardScale(nn.Module):
         super().__init__()
         self.gamma, self.eps = gamma, eps
         self.return_stats = RunningNorm(1)
-        self.register_buffer("discounted_return", torch.zeros(num_envs))
+        # per-env running sums restart with the envs, so they are not checkpointed (and a resumed
+        # run may use another num_envs)
+        self.register_buffer("discounted_return", torch.zeros(num_envs), persistent=False)
 
     @torch.no_grad()
     def update(self, rewards: torch.Tensor, dones: torch.Tensor) -> None:
@@ -657,8 +668,12 @@ class FastTD3(nn.Module):
 
     def load_full_state(self, state: dict) -> None:
         self.load_state_dict(state["modules"])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        for name, optimizer in (("critic_optimizer", self.critic_optimizer), ("actor_optimizer", self.actor_optimizer)):
+            device = optimizer.param_groups[0]["lr"].device
+            optimizer.load_state_dict(state[name])
+            # load_state_dict keeps the saved lr tensor (on the CPU); the update reads it on the device
+            for group in optimizer.param_groups:
+                group["lr"] = torch.as_tensor(group["lr"], device=device).clone()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -703,15 +718,15 @@ class MetricsLogger:
             self.wandb.finish()
 
 
-def save_checkpoint(path: Path, agent: FastTD3, noise: ExplorationNoise, args: Args, counters: dict) -> None:
+def save_checkpoint(path: Path, agent: FastTD3, args: Args, counters: dict) -> None:
     """Everything needed to resume except the replay buffer (gigabytes on the GPU: a resumed run
-    refills it for learning_starts iterations). Written to a temporary file, then renamed, so a
-    crash mid-write never leaves a truncated checkpoint behind."""
+    refills it for learning_starts iterations) and per-env state (envs restart on resume, with
+    fresh noise scales). Written to a temporary file, then renamed, so a crash mid-write never
+    leaves a truncated checkpoint behind."""
     state = {
         "algorithm": ALGORITHM,
         "config": dataclasses.asdict(args),
         "agent": agent.full_state(),
-        "noise_scales": noise.scales,
         "counters": counters,
         "rng": {
             "torch": torch.get_rng_state(),
@@ -797,13 +812,11 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     agent = FastTD3(args, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
     noise = ExplorationNoise(args.num_envs, args.std_min, args.std_max, device)
     buffer = ReplayBuffer(args.num_envs, args.buffer_size, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
-    counters = {"iteration": 0, "updates": 0, "wall_time_s": 0.0}
+    counters = {"iteration": 0, "env_steps": 0, "updates": 0, "wall_time_s": 0.0}
     if checkpoint is not None:
         agent.load_full_state(checkpoint["agent"])
-        noise.scales.copy_(checkpoint["noise_scales"])
         counters.update(checkpoint["counters"])
         restore_rng(checkpoint["rng"])
-    total_iterations = max(1, args.total_steps // args.num_envs)
 
     # --- speed switches, applied once the functions exist ---
     use_amp = args.amp == "on" or (args.amp == "auto" and on_cuda)
@@ -824,27 +837,30 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     with open(run_dir / "config.yaml", "w") as f:
         yaml.safe_dump({k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(args).items()}, f)
     logger = MetricsLogger(run_dir, args)
-    print(f"{ALGORITHM}: {args.env} on {device}, {args.num_envs} envs, {total_iterations} iterations -> {run_dir}")
+    print(f"{ALGORITHM}: {args.env} on {device}, {args.num_envs} envs, {args.total_steps} env steps -> {run_dir}")
 
     from tqdm import tqdm
 
-    progress = tqdm(total=total_iterations * args.num_envs, initial=counters["iteration"] * args.num_envs,
-                    unit="step", unit_scale=True, dynamic_ncols=True, mininterval=1.0)
+    progress = tqdm(total=args.total_steps, initial=counters["env_steps"], unit="step", unit_scale=True,
+                    dynamic_ncols=True, mininterval=1.0)
     obs, critic_obs = envs.reset()
     # Episode statistics accumulate on the device and are read only at logging time.
     episode_return_sum = torch.zeros((), device=device)
     episode_length_sum = torch.zeros((), device=device)
     episode_count = torch.zeros((), device=device)
-    update_metrics: dict[str, torch.Tensor] = {}
+    # every metric exists from the first row on (NaN until its first update): the CSV's columns are
+    # fixed by that row
+    nan = torch.full((), float("nan"), device=device)
+    update_metrics = dict.fromkeys(("critic_loss", "q_mean", "critic_grad_norm", "actor_loss", "actor_grad_norm"), nan)
     row: dict[str, float] = {}
     last_eval = (float("nan"), float("nan"))
     interval_start, interval_iterations = time.perf_counter(), 0
     first_update_iteration = counters["iteration"] + max(args.learning_starts, args.num_steps)
 
     def checkpoint_now(name: str) -> None:
-        save_checkpoint(run_dir / "checkpoints" / name, agent, noise, args, dict(counters))
+        save_checkpoint(run_dir / "checkpoints" / name, agent, args, dict(counters))
 
-    while counters["iteration"] < total_iterations:
+    while counters["env_steps"] < args.total_steps:
         iteration_start = time.perf_counter()  # wall time counts everything: updates, evals, saves
         iteration = counters["iteration"]
         with torch.no_grad():
@@ -875,25 +891,27 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
                 if actor_step:
                     update_metrics.update({k: v.clone() for k, v in update_actor(batch).items()})
                 agent.soft_update(actor_too=actor_step and args.use_target_actor)
-            agent.set_learning_rates(iteration / total_iterations)
+            agent.set_learning_rates(counters["env_steps"] / args.total_steps)
         counters["iteration"] = iteration = iteration + 1
+        counters["env_steps"] += args.num_envs
+        env_steps = counters["env_steps"]
         progress.update(args.num_envs)
         interval_iterations += 1
 
-        done_training = iteration >= total_iterations
+        done_training = env_steps >= args.total_steps
         if args.eval_interval and iteration % args.eval_interval == 0 or done_training:
             record = bool(args.render_interval) and (iteration % args.render_interval == 0 or done_training)
             eval_return, eval_length, frames = evaluate(agent, eval_envs, record)
             last_eval = (eval_return, eval_length)
             if frames:
-                write_video(run_dir / f"eval_{iteration * args.num_envs}.mp4", frames, fps=50)
+                write_video(run_dir / f"eval_{env_steps}.mp4", frames, fps=50)
         if args.log_interval and iteration % args.log_interval == 0 or done_training or (
             args.eval_interval and iteration % args.eval_interval == 0
         ):
             elapsed = time.perf_counter() - interval_start
             count = episode_count.item()
             row = {
-                "env_steps": iteration * args.num_envs,
+                "env_steps": env_steps,
                 "iteration": iteration,
                 "wall_time_s": counters["wall_time_s"] + time.perf_counter() - iteration_start,
                 "env_steps_per_s": interval_iterations * args.num_envs / max(elapsed, 1e-9),
@@ -911,9 +929,9 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
             last_eval = (float("nan"), float("nan"))
             episode_return_sum.zero_(), episode_length_sum.zero_(), episode_count.zero_()
             interval_start, interval_iterations = time.perf_counter(), 0
-        if args.save_interval and iteration % args.save_interval == 0 and not done_training:
-            checkpoint_now(f"step_{iteration * args.num_envs}.pt")
         counters["wall_time_s"] += time.perf_counter() - iteration_start
+        if args.save_interval and iteration % args.save_interval == 0 and not done_training:
+            checkpoint_now(f"step_{env_steps}.pt")
     checkpoint_now("final.pt")
     progress.close()
     logger.close()
@@ -925,9 +943,9 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     try:
         args, checkpoint = parse_args(argv)
-    except (ConfigError, EnvError) as error:
+        return train(args, checkpoint)
+    except (ConfigError, EnvError) as error:  # train() raises EnvError only while building envs
         sys.exit(f"fast_td3.py: error: {error}")
-    return train(args, checkpoint)
 
 
 if __name__ == "__main__":

@@ -31,7 +31,8 @@ def test_run_writes_metrics_and_checkpoint_then_resumes(tmp_path):
     assert float(rows[-1]["eval_return"]) < 0  # Pendulum returns are negative: a real evaluation ran
     assert (out / "config.yaml").exists() and list(out.glob("events.out.tfevents.*"))
     final = torch.load(out / "checkpoints" / "final.pt", weights_only=False)
-    assert final["counters"]["iteration"] == 200 and final["config"]["total_steps"] == 400
+    assert final["counters"]["iteration"] == 200 and final["counters"]["env_steps"] == 400
+    assert final["config"]["total_steps"] == 400
     assert final["counters"]["updates"] == 2 * (200 - 10)  # num_updates x iterations after learning_starts
 
     # continue to 600 steps in the same run directory
@@ -40,7 +41,7 @@ def test_run_writes_metrics_and_checkpoint_then_resumes(tmp_path):
     assert [int(r["env_steps"]) for r in rows] == [100, 200, 300, 400, 500, 600]
     assert float(rows[-1]["wall_time_s"]) > float(rows[3]["wall_time_s"])  # clock carried over
     resumed = torch.load(out / "checkpoints" / "final.pt", weights_only=False)
-    assert resumed["counters"]["iteration"] == 300
+    assert resumed["counters"]["iteration"] == 300 and resumed["counters"]["env_steps"] == 600
     assert resumed["config"]["batch_size"] == 32  # the checkpoint's config, not hparams.yaml's
     # the buffer refills for learning_starts iterations, then updates continue
     assert resumed["counters"]["updates"] == final["counters"]["updates"] + 2 * (100 - 10)
@@ -104,9 +105,9 @@ def test_bad_hparams_file_entries_are_named(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(fast_td3, "HPARAMS_PATH", bad)
     text = run_bad(["--env", "Pendulum-v1", "--out", str(out)], capsys)
     assert text == "fast_td3.py: error: hparams.yaml: defaults.fast_td3 has unknown keys ['num_updatez']; remove them"
-    bad.write_text(original.replace("  num_envs: 128\n", "  num_envs: lots\n", 1))
+    bad.write_text(original.replace("  seed: 1\n", "  seed: lots\n", 1))
     text = run_bad(["--env", "HalfCheetah-v5", "--out", str(out)], capsys)
-    assert text == "fast_td3.py: error: hparams.yaml: num_envs must be <class 'int'>, got 'lots'"
+    assert text == "fast_td3.py: error: hparams.yaml: seed must be <class 'int'>, got 'lots'"
     assert not out.exists()
 
 
@@ -118,10 +119,25 @@ def test_corrupt_checkpoint_is_refused_and_left_alone(tmp_path, capsys):
     assert text.endswith("pass a file written by fast_td3.py")
     assert bad.read_bytes() == b"not a checkpoint at all"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["final.pt"]
+    old_version = tmp_path / "old.pt"
+    torch.save({"algorithm": "fast_td3", "config": {"env": "Pendulum-v1", "num_updatez": 2}}, old_version)
+    text = run_bad(["--resume", str(old_version)], capsys)
+    assert text == f"fast_td3.py: error: checkpoint {old_version}: unknown key 'num_updatez'; remove it"
     other = tmp_path / "other.pt"
     torch.save({"weights": 1}, other)
     text = run_bad(["--resume", str(other)], capsys)
     assert text == f"fast_td3.py: error: {other} is not a fast_td3.py checkpoint; pass a file from <run>/checkpoints/"
+
+
+def test_resume_refuses_a_different_architecture_and_accepts_more_envs(tmp_path, capsys):
+    out = tmp_path / "run"
+    fast_td3.main(["--env", "Pendulum-v1", "--total-steps", "100", "--out", str(out), *TINY])
+    checkpoint = str(out / "checkpoints" / "final.pt")
+    text = run_bad(["--resume", checkpoint, "--critic-hidden-dims", "32"], capsys)
+    assert text == ("fast_td3.py: error: --critic-hidden-dims cannot change on resume (the checkpoint has [16]); "
+                    "start a new run instead")
+    row = fast_td3.main(["--resume", checkpoint, "--num-envs", "4", "--total-steps", "200"])
+    assert row["env_steps"] == 200 and row["iteration"] == 75  # 50 iterations of 2 envs, then 25 of 4
 
 
 def test_missing_env_says_what_to_pass(capsys):

@@ -184,7 +184,6 @@ def test_checkpoint_round_trip_gives_identical_actions_and_losses(tmp_path):
     args = small_args()
     torch.manual_seed(0)
     agent = fast_td3.FastTD3(args, 3, 3, 1, "cpu")
-    noise = ExplorationNoise(args.num_envs, args.std_min, args.std_max, "cpu")
     for seed in range(3):
         agent.obs_norm.update(random_batch(64, seed=seed)["obs"])
         agent.critic_obs_norm.update(random_batch(64, seed=seed)["critic_obs"])
@@ -192,14 +191,14 @@ def test_checkpoint_round_trip_gives_identical_actions_and_losses(tmp_path):
         agent.update_actor(random_batch(64, seed=seed))
         agent.soft_update(actor_too=False)
     path = tmp_path / "ckpt.pt"
-    fast_td3.save_checkpoint(path, agent, noise, args, {"iteration": 3, "updates": 3, "wall_time_s": 1.0})
+    fast_td3.save_checkpoint(path, agent, args, {"iteration": 3, "updates": 3, "wall_time_s": 1.0})
 
     checkpoint = fast_td3.load_checkpoint(path)
     restored = fast_td3.FastTD3(fast_td3.Args(**checkpoint["config"]), 3, 3, 1, "cpu")
     restored.load_full_state(checkpoint["agent"])
     obs = random_batch(16, seed=99)["obs"]
     assert torch.equal(agent.act(agent.obs_norm(obs)), restored.act(restored.obs_norm(obs)))
-    assert torch.equal(checkpoint["noise_scales"], noise.scales)
+    assert restored.critic_optimizer.param_groups[0]["lr"].device == torch.device("cpu")
     for seed in (10, 11):  # the optimiser states must match too, or the second step would differ
         torch.manual_seed(seed)
         expected = agent.update_critic(random_batch(64, seed=seed))

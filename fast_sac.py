@@ -1,0 +1,1043 @@
+"""FastSAC: the FastTD3 recipe (parallel envs, big batches, distributional critic) applied to SAC.
+
+Differences from plain SAC (Haarnoja et al., 2018; CleanRL's sac_continuous_action.py):
+- Thousands of envs step in parallel (one *iteration* = one step of every env, then
+  ``num_updates`` gradient updates), and updates use very large batches (32,768).
+- The twin critics are distributional (C51): each predicts a categorical distribution over
+  ``num_atoms`` fixed returns in [v_min, v_max], trained by cross-entropy against the n-step soft
+  Bellman target projected onto that support. Clipped double Q picks, per sample, the target
+  critic whose expected value is smaller.
+- The soft target's entropy term moves the support: the target distribution is that of
+  r + gamma^k * bootstrap * (z - alpha * log_pi(a'|s')), i.e. every atom of the bootstrapped
+  distribution is shifted by -alpha * log_pi before the projection (see ``FastSAC.update_critic``).
+  Only the bootstrap state's entropy enters an n-step target, not that of the k-1 states between.
+- n-step returns, a per-env ring replay buffer kept on the training device, running observation
+  normalisation, AdamW with weight decay, optional cosine learning-rate decay, target critics
+  with tau=0.1, actor (and temperature) updates every ``policy_frequency`` critic updates.
+- Asymmetric actor-critic: the critic sees the env's privileged observations when it has any.
+- A small initial temperature (``init_alpha`` 0.001, as in the FastTD3 release's FastSAC) and
+  log-std bounded to [-5, 0] (plain SAC implementations use [-5, 2]); see ``Actor``.
+- Speed: bf16 autocast, torch.compile and CUDA graphs (all switchable), no host syncs in the loop
+  except at logging intervals.
+
+Differences from fast_td3.py (otherwise the same file, section for section):
+- The actor is a tanh-squashed Gaussian with a state-dependent log-std; exploration is sampling
+  from it, so there is no mixed exploration noise (std_min/std_max), no target policy smoothing
+  (policy_noise/noise_clip) and no target actor. Evaluation acts with tanh(mean).
+- The critic target subtracts the entropy term (above); the actor minimises alpha * log_pi - Q.
+- A learned temperature alpha = exp(log_alpha) (``autotune``, ``alpha_lr``, ``init_alpha``,
+  ``target_entropy_scale``), updated with the actor.
+
+Run ``python fast_sac.py --env T1JoystickRough`` (defaults from hparams.yaml; ``--help`` shows
+the values that will run for that env).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import math
+import os
+import random
+import sys
+import time
+import types
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+import yaml
+
+from envs import EnvError, check_env_options, make_env, resolve_env
+
+ALGORITHM = "fast_sac"
+HPARAMS_PATH = Path(__file__).resolve().parent / "hparams.yaml"
+
+
+@dataclass(kw_only=True)
+class Args:
+    """Every field's default comes from hparams.yaml (defaults -> suite -> task)."""
+
+    # --- run ---
+    env: str
+    """task: a MuJoCo Playground name (aliases like T1JoystickRough work), an HBLike-*/h1-*/h1hand-*
+    HumanoidBench id, or any gymnasium id"""
+    seed: int
+    """seed of torch, numpy, python and the envs"""
+    num_envs: int
+    """parallel training envs"""
+    num_eval_envs: int
+    """parallel evaluation envs (a separate env instance; each runs one episode per evaluation)"""
+    total_steps: int
+    """environment steps to train for, summed over all envs (iterations = total_steps / num_envs)"""
+    device: Literal["auto", "cpu", "cuda"]
+    """training device; auto picks cuda when available"""
+    out: str | None = None
+    """run directory (config.yaml, metrics.csv, TensorBoard events, checkpoints/); default
+    runs/<env>__fast_sac__<seed>__<time>, or the resumed run's own directory"""
+    resume: str | None = None
+    """checkpoint to continue from; its config is the base and flags given here override it"""
+    log_interval: int
+    """iterations between metrics rows (the only host syncs of the loop)"""
+    eval_interval: int
+    """iterations between evaluations of the deterministic policy tanh(mean) (0: only at the end)"""
+    save_interval: int
+    """iterations between checkpoints (one is always written at the end)"""
+    render_interval: int
+    """iterations between MP4 videos of an evaluation episode (0: none)"""
+    compile: Literal["auto", "on", "off"]
+    """torch.compile the update and policy functions; auto: on for CUDA, off for CPU"""
+    amp: Literal["auto", "on", "off"]
+    """bf16 autocast; auto: on for CUDA, off for CPU"""
+    compile_mode: str
+    """torch.compile mode on CUDA ("reduce-overhead" captures CUDA graphs; "default" does not)"""
+    wandb_project: str | None
+    """also log to this Weights & Biases project (needs wandb installed)"""
+
+    # --- env options (a suite that cannot honour one refuses it) ---
+    episode_length: int | None
+    """override the task's episode length in env steps (None: the task's own)"""
+    domain_randomization: bool
+    """Playground: randomise physics per env with the task's domain randomiser"""
+    push_perturbations: bool
+    """Playground: random pushes (T1/G1/Go1 joystick tasks); off as in the report"""
+    tuned_reward: bool
+    """Playground T1/G1: the FastTD3-tuned reward scales (gait figure, sim-to-real)"""
+    physics_impl: str
+    """Playground physics backend: jax (MJX) or warp (needs warp-lang)"""
+    menagerie_path: str | None
+    """MuJoCo Menagerie checkout for robot models (default: $MENAGERIE_PATH)"""
+
+    # --- algorithm (names shared with fast_td3.py mean the same thing there) ---
+    gamma: float
+    """discount factor"""
+    batch_size: int
+    """transitions per gradient update"""
+    buffer_size: int
+    """replay capacity per env; the buffer holds buffer_size x num_envs transitions on the device"""
+    learning_starts: int
+    """iterations of data collection (with the initial, near-zero-mean policy) before the first update"""
+    num_updates: int
+    """critic updates per iteration"""
+    num_steps: int
+    """n of the n-step return (stops at episode ends)"""
+    tau: float
+    """soft target update rate of the critics: target <- target + tau (online - target)"""
+    critic_lr: float
+    """critic learning rate at the start"""
+    actor_lr: float
+    """actor learning rate at the start"""
+    critic_lr_end: float
+    """critic learning rate at the end of the cosine decay (equal to critic_lr: constant)"""
+    actor_lr_end: float
+    """actor learning rate at the end of the cosine decay"""
+    weight_decay: float
+    """AdamW weight decay of the actor and critic optimisers (never of the temperature)"""
+    max_grad_norm: float
+    """clip gradient norms to this (0: no clipping)"""
+    actor_hidden_dims: tuple[int, ...]
+    """actor MLP widths (shared trunk of the mean and log-std heads)"""
+    critic_hidden_dims: tuple[int, ...]
+    """critic MLP widths (each of the twin critics)"""
+    actor_init_scale: float
+    """std of the last-layer weights of both actor heads: a small value starts every state at
+    mean 0 and log-std in the middle of [log_std_min, log_std_max]"""
+    num_atoms: int
+    """atoms of the C51 support"""
+    v_min: float
+    """lowest return on the support (targets below are clamped)"""
+    v_max: float
+    """highest return on the support (targets above are clamped)"""
+    use_cdq: bool
+    """clipped double Q: target from the critic with the smaller expected value, actor loss on the
+    smaller of the two expected values (off: the mean, in both)"""
+    reward_normalization: bool
+    """scale rewards by the running std of the discounted return"""
+    obs_normalization: bool
+    """normalise observations by running mean and variance"""
+    policy_frequency: int
+    """one actor and temperature update every policy_frequency critic updates"""
+    log_std_min: float
+    """lower bound of the actor's pre-tanh log-std"""
+    log_std_max: float
+    """upper bound of the actor's pre-tanh log-std; the entropy of tanh(N(0, std)) peaks near
+    std 0.9 and falls beyond, so std above ~1 only pushes actions onto +-1"""
+    autotune: bool
+    """learn the temperature towards the target entropy (off: alpha stays init_alpha)"""
+    init_alpha: float
+    """initial (or, without autotune, fixed) entropy temperature alpha"""
+    alpha_lr: float
+    """Adam learning rate of log_alpha (constant)"""
+    target_entropy_scale: float
+    """target entropy = target_entropy_scale x (-action_dim) nats (1.0: SAC's usual heuristic)"""
+
+
+# ----------------------------------------------------------------------------------------------
+# Configuration: hparams.yaml layers, then the command line; bad input stops before any output.
+# ----------------------------------------------------------------------------------------------
+
+
+class ConfigError(ValueError):
+    """Bad hyperparameters or checkpoint; the message names the problem and the fix."""
+
+
+def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
+    """Merges defaults -> suites.<suite> -> tasks.<env> for this script (see hparams.yaml)."""
+    path = path or HPARAMS_PATH
+    with open(path) as f:
+        spec = yaml.safe_load(f)
+    script_names = {"fast_td3", "fast_sac", "ppo"}
+    fields = {f.name for f in dataclasses.fields(Args)}
+    config: dict = {}
+    layers = [("defaults", spec.get("defaults", {})), (f"suites.{suite}", spec.get("suites", {}).get(suite))]
+    layers.append((f"tasks.{env_name}", spec.get("tasks", {}).get(env_name)))
+    for where, layer in layers:
+        layer = layer or {}
+        # plain keys belong to whichever scripts have a field of that name (fast_td3's std_min is
+        # not fast_sac's); within a layer this script's own section wins over them, wherever it stands
+        config.update({k: v for k, v in layer.items() if k in fields and k not in script_names})
+        section = layer.get(ALGORITHM) or {}
+        unknown = sorted(set(section) - fields)
+        if unknown:
+            raise ConfigError(f"{path.name}: {where}.{ALGORITHM} has unknown keys {unknown}; remove them")
+        config.update(section)
+    return config
+
+
+def _type_ok(value, hint) -> bool:
+    origin, params = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Union or origin is types.UnionType:  # Optional[X] or X | None
+        return any(_type_ok(value, p) for p in params)
+    if origin is Literal:
+        return value in params
+    if origin is tuple:
+        return isinstance(value, (list, tuple)) and all(_type_ok(v, params[0]) for v in value)
+    if hint is type(None):
+        return value is None
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, hint)
+
+
+def check_types(config: dict, source: str) -> dict:
+    hints = typing.get_type_hints(Args)
+    for key, value in config.items():
+        if key not in hints:
+            raise ConfigError(f"{source}: unknown key {key!r}; remove it")
+        if not _type_ok(value, hints[key]):
+            raise ConfigError(f"{source}: {key} must be {hints[key]}, got {value!r}")
+        if typing.get_origin(hints[key]) is tuple:
+            config[key] = tuple(value)
+    missing = [f.name for f in dataclasses.fields(Args) if f.name not in config and f.default is dataclasses.MISSING]
+    if missing:
+        raise ConfigError(f"{source}: no value for {missing}; add them to hparams.yaml")
+    return config
+
+
+def env_options_of(args: Args) -> dict:
+    return dict(
+        episode_length=args.episode_length,
+        domain_randomization=args.domain_randomization,
+        push_perturbations=args.push_perturbations,
+        tuned_reward=args.tuned_reward,
+        physics_impl=args.physics_impl,
+        menagerie_path=args.menagerie_path,
+    )
+
+
+def validate(args: Args) -> None:
+    """Impossible values, each with the fix."""
+    checks = [
+        (args.num_envs > 0, f"--num-envs must be positive, got {args.num_envs}"),
+        (args.num_eval_envs > 0, f"--num-eval-envs must be positive, got {args.num_eval_envs}"),
+        (args.total_steps >= args.num_envs, "--total-steps must cover at least one iteration (>= num_envs)"),
+        (args.buffer_size > 0, f"--buffer-size must be positive, got {args.buffer_size}"),
+        (args.batch_size > 0, f"--batch-size must be positive, got {args.batch_size}"),
+        (
+            args.batch_size <= args.buffer_size * args.num_envs,
+            f"--batch-size {args.batch_size} is larger than the replay buffer holds "
+            f"(buffer_size x num_envs = {args.buffer_size * args.num_envs}); lower it or raise --buffer-size",
+        ),
+        (args.v_min < args.v_max, f"--v-min ({args.v_min}) must be below --v-max ({args.v_max})"),
+        (args.num_atoms >= 2, f"--num-atoms must be at least 2, got {args.num_atoms}"),
+        (args.num_steps >= 1, f"--num-steps must be at least 1, got {args.num_steps}"),
+        (args.num_steps <= args.buffer_size, "--num-steps must not exceed --buffer-size"),
+        (args.num_updates >= 1, f"--num-updates must be at least 1, got {args.num_updates}"),
+        (args.policy_frequency >= 1, f"--policy-frequency must be at least 1, got {args.policy_frequency}"),
+        (0.0 < args.gamma <= 1.0, f"--gamma must be in (0, 1], got {args.gamma}"),
+        (0.0 < args.tau <= 1.0, f"--tau must be in (0, 1], got {args.tau}"),
+        (
+            args.log_std_min < args.log_std_max,
+            f"--log-std-min ({args.log_std_min}) must be below --log-std-max ({args.log_std_max})",
+        ),
+        (args.init_alpha > 0.0, f"--init-alpha must be positive (alpha = exp(log_alpha)), got {args.init_alpha}"),
+        (min(args.critic_lr, args.actor_lr, args.critic_lr_end, args.actor_lr_end, args.alpha_lr) >= 0,
+         "learning rates must be >= 0"),
+        (len(args.actor_hidden_dims) > 0 and len(args.critic_hidden_dims) > 0, "hidden dims must not be empty"),
+        (min(args.log_interval, args.eval_interval, args.save_interval, args.render_interval) >= 0,
+         "intervals must be >= 0"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise ConfigError(message)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda was asked for but torch sees no CUDA device; use --device cpu")
+    check_env_options(args.env, **env_options_of(args))
+
+
+# What the networks' and normalisers' shapes depend on: a resumed run must keep them.
+FIXED_ON_RESUME = ("env", "actor_hidden_dims", "critic_hidden_dims", "num_atoms", "v_min", "v_max")
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as error:  # unreadable, truncated or not a torch file
+        raise ConfigError(f"cannot read checkpoint {path}: {error}; pass a file written by fast_sac.py") from None
+    if not isinstance(checkpoint, dict) or checkpoint.get("algorithm") != ALGORITHM:
+        raise ConfigError(f"{path} is not a fast_sac.py checkpoint; pass a file from <run>/checkpoints/")
+    return checkpoint
+
+
+def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
+    """Resolves hparams.yaml for --env (or the checkpoint's config for --resume), then the CLI.
+
+    Returns the arguments and the loaded checkpoint (None for a fresh run).
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--env")
+    pre.add_argument("--resume")
+    known, _ = pre.parse_known_args(argv)
+    checkpoint = None
+    if known.resume:
+        checkpoint = load_checkpoint(known.resume)
+        base = dict(checkpoint["config"])
+        base["resume"] = known.resume
+    elif known.env:
+        canonical, suite = resolve_env(known.env)
+        base = check_types({**load_layers(canonical, suite), "env": canonical}, HPARAMS_PATH.name)
+    elif any(flag in argv for flag in ("-h", "--help")):
+        base = check_types({**load_layers("", ""), "env": "<required>"}, HPARAMS_PATH.name)
+    else:
+        raise ConfigError("pass --env NAME (for example --env T1JoystickRough) or --resume CHECKPOINT")
+    args = tyro.cli(Args, args=argv, default=Args(**base), prog="fast_sac.py", description=__doc__)
+    if known.env:
+        args.env = resolve_env(args.env)[0]
+    if checkpoint is not None:
+        for key in FIXED_ON_RESUME:
+            saved = checkpoint["config"][key]
+            if getattr(args, key) != (tuple(saved) if isinstance(saved, list) else saved):
+                raise ConfigError(f"--{key.replace('_', '-')} cannot change on resume (the checkpoint has "
+                                  f"{saved}); start a new run instead")
+    validate(args)
+    return args, checkpoint
+
+
+# ----------------------------------------------------------------------------------------------
+# Networks
+# ----------------------------------------------------------------------------------------------
+
+
+def squashed_gaussian_log_prob(pre_tanh: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """log density of the action a = tanh(u), u ~ N(mean, exp(log_std)), summed over action dims.
+
+    Change of variables: log p(a) = log N(u) - log|da/du| = log N(u) - log(1 - tanh(u)^2), with
+    log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), which stays finite where tanh(u) rounds to
+    +-1 (the usual log(1 - a^2 + 1e-6) caps the correction instead and biases log_pi there).
+    """
+    z = (pre_tanh - mean) * torch.exp(-log_std)
+    log_normal = -0.5 * z.pow(2) - log_std - 0.5 * math.log(2.0 * math.pi)
+    log_det = 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
+    return (log_normal - log_det).sum(-1)
+
+
+class Actor(nn.Module):
+    """Tanh-squashed Gaussian policy: MLP trunk with ReLU, then a mean head and a log-std head.
+
+    The log-std is bounded smoothly by tanh rescaling onto [log_std_min, log_std_max] (no dead
+    gradient at a hard clamp). The defaults [-5, 0] do two things. The upper bound std 1 sits just
+    above where the entropy of tanh(N(0, std)) peaks (std ~0.9): a larger std only saturates actions
+    at +-1 (bang-bang control, rough on a humanoid) while *lowering* the squashed entropy, so plain
+    SAC's bound of 2 (std 7.4) adds nothing the temperature asks for. With a small
+    ``actor_init_scale`` every state starts at the middle of the range, log-std -2.5 (std 0.08):
+    about where a tanh-Gaussian meets the default target entropy of -1 nat per action dim (std
+    0.09), so the temperature starts with no large correction to make in either direction.
+    """
+
+    def __init__(
+        self,
+        num_obs: int,
+        num_actions: int,
+        hidden_dims: tuple[int, ...],
+        init_scale: float,
+        log_std_min: float,
+        log_std_max: float,
+    ):
+        super().__init__()
+        layers, width = [], num_obs
+        for hidden in hidden_dims:
+            layers += [nn.Linear(width, hidden), nn.ReLU()]
+            width = hidden
+        self.trunk = nn.Sequential(*layers)
+        self.mean_head = nn.Linear(width, num_actions)
+        self.log_std_head = nn.Linear(width, num_actions)
+        # Near-zero initial means: a humanoid that starts by flailing falls at once.
+        for head in (self.mean_head, self.log_std_head):
+            nn.init.normal_(head.weight, 0.0, init_scale)
+            nn.init.zeros_(head.bias)
+        self.log_std_min, self.log_std_max = log_std_min, log_std_max
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Returns the pre-tanh mean and log-std, [batch, num_actions] each, in float32."""
+        features = self.trunk(obs)
+        mean = self.mean_head(features).float()
+        squashed = torch.tanh(self.log_std_head(features).float())
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (squashed + 1.0)
+        return mean, log_std
+
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterised sample a = tanh(mean + std * eps) and its log-prob [batch]."""
+        mean, log_std = self(obs)
+        pre_tanh = mean + torch.exp(log_std) * torch.randn_like(mean)
+        return torch.tanh(pre_tanh), squashed_gaussian_log_prob(pre_tanh, mean, log_std)
+
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self(obs)[0])
+
+
+class EnsembleLinear(nn.Module):
+    """``num_members`` independent linear layers evaluated in one batched matmul."""
+
+    def __init__(self, num_members: int, in_features: int, out_features: int):
+        super().__init__()
+        bound = 1.0 / math.sqrt(in_features)  # nn.Linear's default initialisation, per member
+        self.weight = nn.Parameter(torch.empty(num_members, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(num_members, 1, out_features).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # x: [batch, in] (shared by all members) or [members, batch, in] -> [members, batch, out]
+        return torch.matmul(x, self.weight) + self.bias
+
+
+class DistributionalTwinCritic(nn.Module):
+    """Twin C51 critics: logits over ``num_atoms`` returns on a fixed support, for each critic."""
+
+    def __init__(self, num_obs, num_actions, hidden_dims, num_atoms, v_min, v_max, num_critics=2):
+        super().__init__()
+        layers, width = [], num_obs + num_actions
+        for hidden in hidden_dims:
+            layers += [EnsembleLinear(num_critics, width, hidden), nn.ReLU()]
+            width = hidden
+        self.net = nn.Sequential(*layers, EnsembleLinear(num_critics, width, num_atoms))
+        self.register_buffer("support", torch.linspace(v_min, v_max, num_atoms))
+
+    def forward(self, critic_obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Returns logits [num_critics, batch, num_atoms]."""
+        return self.net(torch.cat([critic_obs, actions], dim=-1))
+
+    def expected_value(self, logits: torch.Tensor) -> torch.Tensor:
+        return (torch.softmax(logits.float(), dim=-1) * self.support).sum(-1)
+
+
+def project_distribution(
+    next_probs: torch.Tensor,
+    rewards: torch.Tensor,
+    bootstrap: torch.Tensor,
+    discount: torch.Tensor,
+    v_min: float,
+    v_max: float,
+) -> torch.Tensor:
+    """C51 projection of r + bootstrap * discount * z onto the fixed support.
+
+    next_probs [batch, num_atoms]; rewards, bootstrap (0/1), discount [batch]. Each atom's mass is
+    split between the two support points around its target in proportion to closeness; targets
+    outside [v_min, v_max] are clamped onto the end points. Total mass is conserved exactly.
+    """
+    num_atoms = next_probs.shape[-1]
+    delta_z = (v_max - v_min) / (num_atoms - 1)
+    support = torch.linspace(v_min, v_max, num_atoms, device=next_probs.device)
+    target_z = rewards.unsqueeze(-1) + (bootstrap * discount).unsqueeze(-1) * support
+    position = ((target_z.clamp(v_min, v_max) - v_min) / delta_z).clamp(0, num_atoms - 1)
+    # lower is at most num_atoms - 2 so that lower + 1 always exists; an atom that lands exactly on
+    # a support point then gives all its mass to one of the two (weight 1 and 0), none is lost.
+    lower = position.floor().clamp(max=num_atoms - 2)
+    upper_weight = position - lower
+    lower_index = lower.long()
+    projected = torch.zeros_like(next_probs)
+    projected.scatter_add_(-1, lower_index, next_probs * (1.0 - upper_weight))
+    projected.scatter_add_(-1, lower_index + 1, next_probs * upper_weight)
+    return projected
+
+
+# ----------------------------------------------------------------------------------------------
+# Replay and normalisation
+# ----------------------------------------------------------------------------------------------
+
+
+class ReplayBuffer:
+    """Per-env ring buffers on the training device, sampled as n-step transitions.
+
+    Each env has its own ring of ``capacity`` steps, all written together once per iteration, so
+    consecutive slots of one env's ring are consecutive steps of that env. A sample picks an env
+    and a start step whose n-step window is already written, sums discounted rewards up to the
+    first episode end in the window, and bootstraps from the next observation stored at the
+    window's last step (the final observation of a finished episode, never the next episode's
+    first one), except where that episode terminated.
+    """
+
+    def __init__(self, num_envs, capacity, num_obs, num_critic_obs, num_actions, device):
+        self.num_envs, self.capacity, self.device = num_envs, capacity, torch.device(device)
+        shape = (num_envs, capacity)
+        self.obs = torch.zeros(*shape, num_obs, device=device)
+        self.critic_obs = torch.zeros(*shape, num_critic_obs, device=device)
+        self.next_obs = torch.zeros(*shape, num_obs, device=device)
+        self.next_critic_obs = torch.zeros(*shape, num_critic_obs, device=device)
+        self.actions = torch.zeros(*shape, num_actions, device=device)
+        self.rewards = torch.zeros(*shape, device=device)
+        self.dones = torch.zeros(*shape, dtype=torch.bool, device=device)
+        self.terminations = torch.zeros(*shape, dtype=torch.bool, device=device)
+        self.steps_written = 0  # per env; a host counter, so sampling needs no device sync
+
+    def extend(self, obs, critic_obs, actions, rewards, dones, time_outs, next_obs, next_critic_obs):
+        slot = self.steps_written % self.capacity
+        self.obs[:, slot] = obs
+        self.critic_obs[:, slot] = critic_obs
+        self.actions[:, slot] = actions
+        self.rewards[:, slot] = rewards
+        self.dones[:, slot] = dones
+        self.terminations[:, slot] = dones & ~time_outs
+        self.next_obs[:, slot] = next_obs
+        self.next_critic_obs[:, slot] = next_critic_obs
+        self.steps_written += 1
+
+    def sample(self, batch_size: int, num_steps: int, gamma: float) -> dict[str, torch.Tensor]:
+        oldest = max(0, self.steps_written - self.capacity)
+        num_starts = self.steps_written - oldest - num_steps + 1
+        assert num_starts > 0, "sample() before num_steps iterations were written"
+        env = torch.randint(0, self.num_envs, (batch_size,), device=self.device)
+        start = torch.randint(oldest, oldest + num_starts, (batch_size,), device=self.device)
+        window = (start.unsqueeze(1) + torch.arange(num_steps, device=self.device)) % self.capacity
+        env_rows = env.unsqueeze(1)
+        dones = self.dones[env_rows, window]  # [batch, n]
+        # step k counts while no episode ended at steps 0..k-1 of the window
+        alive = (dones.cumsum(1) - dones.long()) == 0
+        discounts = gamma ** torch.arange(num_steps, device=self.device, dtype=torch.float32)
+        rewards = (self.rewards[env_rows, window] * alive * discounts).sum(1)
+        last = torch.where(dones.any(1), dones.long().argmax(1), num_steps - 1)  # first done, else n-1
+        last_slot = window.gather(1, last.unsqueeze(1)).squeeze(1)
+        first_slot = window[:, 0]
+        return {
+            "obs": self.obs[env, first_slot],
+            "critic_obs": self.critic_obs[env, first_slot],
+            "actions": self.actions[env, first_slot],
+            "rewards": rewards,
+            "next_obs": self.next_obs[env, last_slot],
+            "next_critic_obs": self.next_critic_obs[env, last_slot],
+            "bootstrap": (~self.terminations[env, last_slot]).float(),
+            "discount": gamma ** (last + 1).float(),
+        }
+
+
+class RunningNorm(nn.Module):
+    """Running mean and variance over all observations seen (Chan et al.'s parallel update)."""
+
+    def __init__(self, size: int, eps: float = 1e-2):
+        super().__init__()
+        self.eps = eps
+        self.register_buffer("mean", torch.zeros(size))
+        self.register_buffer("var", torch.ones(size))
+        self.register_buffer("count", torch.zeros(()))
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        batch_mean, batch_var, n = x.mean(0), x.var(0, unbiased=False), x.shape[0]
+        total = self.count + n
+        delta = batch_mean - self.mean
+        self.var.copy_((self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total)
+        self.mean.add_(delta * n / total)
+        self.count.copy_(total)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / (self.var.sqrt() + self.eps)
+
+
+class RewardScale(nn.Module):
+    """Reward scale 1 / std of the running discounted return (optional reward normalisation)."""
+
+    def __init__(self, num_envs: int, gamma: float, eps: float = 1e-8):
+        super().__init__()
+        self.gamma, self.eps = gamma, eps
+        self.return_stats = RunningNorm(1)
+        # per-env running sums restart with the envs, so they are not checkpointed (and a resumed
+        # run may use another num_envs)
+        self.register_buffer("discounted_return", torch.zeros(num_envs), persistent=False)
+
+    @torch.no_grad()
+    def update(self, rewards: torch.Tensor, dones: torch.Tensor) -> None:
+        self.discounted_return.mul_(self.gamma).add_(rewards)
+        self.return_stats.update(self.discounted_return.unsqueeze(1))
+        self.discounted_return.masked_fill_(dones, 0.0)
+
+    def forward(self, rewards: torch.Tensor) -> torch.Tensor:
+        return rewards / (self.return_stats.var.sqrt() + self.eps)
+
+
+# ----------------------------------------------------------------------------------------------
+# The agent: networks, temperature, optimisers and the update functions
+# ----------------------------------------------------------------------------------------------
+
+
+def temperature_loss(log_alpha: torch.Tensor, log_pi: torch.Tensor, target_entropy: float) -> torch.Tensor:
+    """SAC's temperature loss -log_alpha * (log_pi + target_entropy), averaged over the batch.
+
+    Its gradient on log_alpha is entropy - target_entropy (entropy = -mean log_pi): negative when
+    the policy's entropy is below the target, so gradient descent raises alpha and with it the
+    entropy bonus; positive above the target, lowering alpha. (Differentiating log_alpha rather
+    than alpha keeps the step size independent of alpha's scale.)
+    """
+    return -(log_alpha * (log_pi + target_entropy).detach()).mean()
+
+
+class FastSAC(nn.Module):
+    """Actor, twin distributional critic with targets, temperature, normalisers and optimisers.
+
+    No target actor: as in SAC, the next action of the soft target is sampled from the current
+    actor. log_alpha is a parameter of this module, so it is checkpointed with the networks.
+    """
+
+    def __init__(self, args: Args, num_obs: int, num_critic_obs: int, num_actions: int, device):
+        super().__init__()
+        self.args = args
+        self.actor = Actor(num_obs, num_actions, args.actor_hidden_dims, args.actor_init_scale,
+                           args.log_std_min, args.log_std_max)
+        critic_shape = (num_critic_obs, num_actions, args.critic_hidden_dims, args.num_atoms, args.v_min, args.v_max)
+        self.critic = DistributionalTwinCritic(*critic_shape)
+        self.target_critic = DistributionalTwinCritic(*critic_shape)
+        self.target_critic.load_state_dict(self.critic.state_dict())
+        self.target_critic.requires_grad_(False)
+        self.log_alpha = nn.Parameter(torch.tensor(math.log(args.init_alpha)), requires_grad=args.autotune)
+        self.target_entropy = -args.target_entropy_scale * num_actions
+        self.obs_norm = RunningNorm(num_obs)
+        self.critic_obs_norm = RunningNorm(num_critic_obs)
+        self.reward_scale = RewardScale(args.num_envs, args.gamma)
+        self.to(device)
+        on_cuda = torch.device(device).type == "cuda"
+        # lr as a tensor so a schedule can change it without recompiling or re-capturing graphs;
+        # capturable/fused AdamW keeps the step on the GPU (CUDA-graph safe).
+        optim = dict(weight_decay=args.weight_decay, capturable=on_cuda, fused=on_cuda)
+        self.critic_optimizer = torch.optim.AdamW(
+            self.critic.parameters(), lr=torch.tensor(args.critic_lr, device=device), **optim
+        )
+        self.actor_optimizer = torch.optim.AdamW(
+            self.actor.parameters(), lr=torch.tensor(args.actor_lr, device=device), **optim
+        )
+        # Plain Adam for the temperature: weight decay would pull log_alpha towards 0 (alpha 1).
+        self.alpha_optimizer = torch.optim.Adam(
+            [self.log_alpha], lr=torch.tensor(args.alpha_lr, device=device), capturable=on_cuda
+        )
+        self.autocast = dict(device_type=torch.device(device).type, dtype=torch.bfloat16, enabled=False)
+
+    def normalize(self, obs: torch.Tensor, critic_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if not self.args.obs_normalization:
+            return obs, critic_obs
+        return self.obs_norm(obs), self.critic_obs_norm(critic_obs)
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        """Deterministic action tanh(mean) for normalised observations (evaluation)."""
+        with torch.autocast(**self.autocast):
+            return self.actor.deterministic(obs).float()
+
+    @torch.no_grad()
+    def explore(self, obs: torch.Tensor) -> torch.Tensor:
+        """Sampled action for normalised observations (data collection)."""
+        with torch.autocast(**self.autocast):
+            return self.actor.sample(obs)[0].float()
+
+    def update_critic(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        args = self.args
+        obs, critic_obs = self.normalize(batch["obs"], batch["critic_obs"])
+        next_obs, next_critic_obs = self.normalize(batch["next_obs"], batch["next_critic_obs"])
+        rewards = self.reward_scale(batch["rewards"]) if args.reward_normalization else batch["rewards"]
+        with torch.no_grad(), torch.autocast(**self.autocast):
+            next_actions, next_log_pi = self.actor.sample(next_obs)
+            next_probs = torch.softmax(self.target_critic(next_critic_obs, next_actions).float(), dim=-1)
+            if args.use_cdq:
+                # the entropy term is the same for both critics, so it does not change which is lower
+                next_values = (next_probs * self.target_critic.support).sum(-1)  # [2, batch]
+                first_is_lower = (next_values[0] < next_values[1]).unsqueeze(-1)
+                next_probs = torch.where(first_is_lower, next_probs[0], next_probs[1])
+            else:
+                next_probs = next_probs.mean(0)
+            # Soft target: the distribution of r + discount * bootstrap * (Z' - alpha * log_pi(a'|s')).
+            # -alpha * log_pi is one number per sample, so it shifts every atom z of Z' alike:
+            # r + d*b*(z - alpha*log_pi) = (r - d*b*alpha*log_pi) + d*b*z. Folding the shift into the
+            # reward argument lets the unchanged C51 projection place (and clamp) the shifted atoms.
+            # A terminated transition (bootstrap 0) gets no entropy term, as in SAC.
+            discounted = batch["discount"] * batch["bootstrap"]
+            soft_rewards = rewards - discounted * self.log_alpha.exp() * next_log_pi
+            target = project_distribution(
+                next_probs, soft_rewards, batch["bootstrap"], batch["discount"], args.v_min, args.v_max
+            )
+        with torch.autocast(**self.autocast):
+            logits = self.critic(critic_obs, batch["actions"])
+        log_probs = torch.log_softmax(logits.float(), dim=-1)
+        # cross-entropy to the projected target, averaged over the batch, summed over both critics
+        critic_loss = -(target * log_probs).sum(-1).mean(-1).sum()
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        grad_norm = self._clip(self.critic)
+        self.critic_optimizer.step()
+        q_values = (log_probs.detach().exp() * self.critic.support).sum(-1)
+        return {"critic_loss": critic_loss.detach(), "q_mean": q_values.mean(), "critic_grad_norm": grad_norm}
+
+    def update_actor(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """One actor step on alpha * log_pi - Q, then (with autotune) one temperature step."""
+        obs, critic_obs = self.normalize(batch["obs"], batch["critic_obs"])
+        # The critic is a constant here: calling it with detached parameters keeps the actor loss
+        # from computing (and then discarding) gradients of the critic's weights.
+        frozen_critic = {name: p.detach() for name, p in self.critic.named_parameters()}
+        alpha = self.log_alpha.detach().exp()
+        with torch.autocast(**self.autocast):
+            actions, log_pi = self.actor.sample(obs)
+            logits = torch.func.functional_call(self.critic, frozen_critic, (critic_obs, actions))
+        values = self.critic.expected_value(logits)
+        q_value = values.min(0).values if self.args.use_cdq else values.mean(0)
+        actor_loss = (alpha * log_pi - q_value).mean()
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        grad_norm = self._clip(self.actor)
+        self.actor_optimizer.step()
+        metrics = {"actor_loss": actor_loss.detach(), "actor_grad_norm": grad_norm, "entropy": -log_pi.detach().mean()}
+        if self.args.autotune:
+            # the log-probs of the actions just sampled (before the actor step): no second forward pass
+            alpha_loss = temperature_loss(self.log_alpha, log_pi, self.target_entropy)
+            self.alpha_optimizer.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            self.alpha_optimizer.step()
+            metrics["alpha_loss"] = alpha_loss.detach()
+        metrics["alpha"] = self.log_alpha.detach().exp()
+        return metrics
+
+    def _clip(self, module: nn.Module) -> torch.Tensor:
+        max_norm = self.args.max_grad_norm if self.args.max_grad_norm > 0 else float("inf")
+        return nn.utils.clip_grad_norm_(module.parameters(), max_norm).detach()
+
+    @torch.no_grad()
+    def soft_update(self) -> None:
+        # target <- target + tau * (online - target), one fused kernel per parameter group
+        targets, online = list(self.target_critic.parameters()), list(self.critic.parameters())
+        torch._foreach_lerp_(targets, online, self.args.tau)
+
+    def set_learning_rates(self, progress: float) -> None:
+        """Cosine decay from *_lr at progress 0 to *_lr_end at progress 1 (the temperature's stays)."""
+        weight = 0.5 * (1.0 + math.cos(math.pi * min(max(progress, 0.0), 1.0)))
+        for optimizer, start, end in (
+            (self.critic_optimizer, self.args.critic_lr, self.args.critic_lr_end),
+            (self.actor_optimizer, self.args.actor_lr, self.args.actor_lr_end),
+        ):
+            for group in optimizer.param_groups:
+                group["lr"].fill_(end + (start - end) * weight)
+
+    def full_state(self) -> dict:
+        return {
+            "modules": self.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "alpha_optimizer": self.alpha_optimizer.state_dict(),
+        }
+
+    def load_full_state(self, state: dict) -> None:
+        self.load_state_dict(state["modules"])
+        for name in ("critic_optimizer", "actor_optimizer", "alpha_optimizer"):
+            optimizer = getattr(self, name)
+            device = optimizer.param_groups[0]["lr"].device
+            optimizer.load_state_dict(state[name])
+            # load_state_dict keeps the saved lr tensor (on the CPU); the update reads it on the device
+            for group in optimizer.param_groups:
+                group["lr"] = torch.as_tensor(group["lr"], device=device).clone()
+
+
+# Update metrics, each a column of metrics.csv from the first row on (NaN until it exists):
+# the columns are fixed by the first row, which may come before the first update.
+UPDATE_METRICS = ("critic_loss", "q_mean", "critic_grad_norm", "actor_loss", "actor_grad_norm", "entropy",
+                  "alpha", "alpha_loss")
+
+
+# ----------------------------------------------------------------------------------------------
+# Run directory: metrics (CSV + TensorBoard + optional wandb), checkpoints, videos
+# ----------------------------------------------------------------------------------------------
+
+
+class MetricsLogger:
+    """One row per log call to metrics.csv (columns fixed by the first row), TensorBoard, wandb."""
+
+    def __init__(self, run_dir: Path, args: Args):
+        self.csv_path = run_dir / "metrics.csv"
+        self.columns: list[str] | None = None
+        if self.csv_path.exists():  # a resumed run appends under its existing header
+            with open(self.csv_path) as f:
+                self.columns = next(csv.reader(f), None)
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.tensorboard = SummaryWriter(str(run_dir))
+        self.wandb = None
+        if args.wandb_project:
+            import wandb
+
+            self.wandb = wandb.init(project=args.wandb_project, config=dataclasses.asdict(args), dir=str(run_dir))
+
+    def log(self, row: dict[str, float]) -> None:
+        if self.columns is None:
+            self.columns = list(row)
+            with open(self.csv_path, "w", newline="") as f:
+                csv.writer(f).writerow(self.columns)
+        with open(self.csv_path, "a", newline="") as f:
+            csv.DictWriter(f, self.columns, extrasaction="ignore").writerow(row)
+        for key, value in row.items():
+            if key != "env_steps" and isinstance(value, (int, float)) and math.isfinite(value):
+                self.tensorboard.add_scalar(key, value, row["env_steps"])
+        if self.wandb is not None:
+            self.wandb.log(row, step=int(row["env_steps"]))
+
+    def close(self) -> None:
+        self.tensorboard.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
+def save_checkpoint(path: Path, agent: FastSAC, args: Args, counters: dict) -> None:
+    """Everything needed to resume except the replay buffer (gigabytes on the GPU: a resumed run
+    refills it for learning_starts iterations) and per-env state (envs restart on resume). Written
+    to a temporary file, then renamed, so a crash mid-write never leaves a truncated checkpoint
+    behind."""
+    state = {
+        "algorithm": ALGORITHM,
+        "config": dataclasses.asdict(args),
+        "agent": agent.full_state(),
+        "counters": counters,
+        "rng": {
+            "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+            "numpy": np.random.get_state(),
+            "python": random.getstate(),
+        },
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def restore_rng(rng: dict) -> None:
+    torch.set_rng_state(rng["torch"])
+    if rng["cuda"] is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(rng["cuda"])
+    np.random.set_state(rng["numpy"])
+    random.setstate(rng["python"])
+
+
+def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
+    try:
+        import imageio.v2 as imageio
+
+        imageio.mimwrite(path, frames, fps=fps, macro_block_size=1)
+    except Exception as error:  # no imageio / ffmpeg: a notice, not a crash
+        print(f"video skipped: cannot write {path.name} ({error}); pip install 'imageio[ffmpeg]'")
+
+
+@torch.no_grad()
+def evaluate(agent: FastSAC, eval_envs, record: bool) -> tuple[float, float, list[np.ndarray]]:
+    """Runs every eval env for one episode with the deterministic policy tanh(mean); returns the mean
+    return, the mean length and (if ``record``) the frames of eval env 0."""
+    obs, critic_obs = eval_envs.reset()
+    finished = torch.zeros(eval_envs.num_envs, dtype=torch.bool, device=obs.device)
+    returns = torch.zeros(eval_envs.num_envs, device=obs.device)
+    lengths = torch.zeros(eval_envs.num_envs, device=obs.device)
+    frames: list[np.ndarray] = []
+    # envs with no time limit would never finish: cap them at 1000 steps
+    for _ in range(eval_envs.max_episode_length or 1000):
+        if record:
+            try:
+                frames.append(eval_envs.render())
+            except NotImplementedError as reason:
+                print(f"video skipped: {reason}")
+                record, frames = False, []
+        actions = agent.act(agent.normalize(obs, critic_obs)[0])
+        obs, _, dones, infos = eval_envs.step(actions)
+        newly_done = dones & ~finished
+        returns = torch.where(newly_done, infos["episode_return"], returns)
+        lengths = torch.where(newly_done, infos["episode_length"].float(), lengths)
+        finished |= dones
+        critic_obs = infos["critic_obs"]
+        if finished.all():
+            break
+    # envs still running at the cap count with their return so far
+    returns = torch.where(finished, returns, infos["episode_return"])
+    return returns.mean().item(), lengths.mean().item(), frames
+
+
+# ----------------------------------------------------------------------------------------------
+# Training
+# ----------------------------------------------------------------------------------------------
+
+
+def train(args: Args, checkpoint: dict | None = None) -> dict:
+    """Trains and returns the last logged metrics row."""
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          ("cpu" if args.device == "auto" else args.device))
+    on_cuda = device.type == "cuda"
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    env_options = env_options_of(args)
+    envs = make_env(args.env, args.num_envs, args.seed, device, **env_options)
+    # Evaluation never runs on the training envs: their episodes would be cut.
+    eval_envs = make_env(
+        args.env, args.num_eval_envs, args.seed + 10_000, device, render=args.render_interval > 0, **env_options
+    )
+
+    agent = FastSAC(args, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
+    buffer = ReplayBuffer(args.num_envs, args.buffer_size, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
+    counters = {"iteration": 0, "updates": 0, "wall_time_s": 0.0}
+    if checkpoint is not None:
+        agent.load_full_state(checkpoint["agent"])
+        counters.update(checkpoint["counters"])
+        restore_rng(checkpoint["rng"])
+    total_iterations = max(1, args.total_steps // args.num_envs)
+
+    # --- speed switches, applied once the functions exist ---
+    use_amp = args.amp == "on" or (args.amp == "auto" and on_cuda)
+    agent.autocast["enabled"] = use_amp
+    update_critic, update_actor = agent.update_critic, agent.update_actor
+    policy = agent.explore
+    if args.compile == "on" or (args.compile == "auto" and on_cuda):
+        mode = args.compile_mode if on_cuda else None
+        update_critic = torch.compile(update_critic, mode=mode)
+        update_actor = torch.compile(update_actor, mode=mode)
+        policy = torch.compile(policy, mode=mode)
+
+    run_dir = Path(args.out) if args.out else (
+        Path(args.resume).resolve().parent.parent if args.resume
+        else Path("runs") / f"{args.env}__{ALGORITHM}__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
+    )
+    (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+    with open(run_dir / "config.yaml", "w") as f:
+        yaml.safe_dump({k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(args).items()}, f)
+    logger = MetricsLogger(run_dir, args)
+    print(f"{ALGORITHM}: {args.env} on {device}, {args.num_envs} envs, {total_iterations} iterations -> {run_dir}")
+
+    from tqdm import tqdm
+
+    progress = tqdm(total=total_iterations * args.num_envs, initial=counters["iteration"] * args.num_envs,
+                    unit="step", unit_scale=True, dynamic_ncols=True, mininterval=1.0)
+    obs, critic_obs = envs.reset()
+    # Episode statistics accumulate on the device and are read only at logging time.
+    episode_return_sum = torch.zeros((), device=device)
+    episode_length_sum = torch.zeros((), device=device)
+    episode_count = torch.zeros((), device=device)
+    update_metrics: dict[str, torch.Tensor] = {}
+    row: dict[str, float] = {}
+    last_eval = (float("nan"), float("nan"))
+    interval_start, interval_iterations = time.perf_counter(), 0
+    first_update_iteration = counters["iteration"] + max(args.learning_starts, args.num_steps)
+
+    def checkpoint_now(name: str) -> None:
+        save_checkpoint(run_dir / "checkpoints" / name, agent, args, dict(counters))
+
+    while counters["iteration"] < total_iterations:
+        iteration_start = time.perf_counter()  # wall time counts everything: updates, evals, saves
+        iteration = counters["iteration"]
+        with torch.no_grad():
+            if args.obs_normalization:
+                agent.obs_norm.update(obs)
+                agent.critic_obs_norm.update(critic_obs)
+            actions = policy(agent.normalize(obs, critic_obs)[0])
+        next_obs, rewards, dones, infos = envs.step(actions)
+        buffer.extend(obs, critic_obs, actions, rewards, dones, infos["time_outs"],
+                      infos["final_obs"], infos["final_critic_obs"])
+        if args.reward_normalization:
+            agent.reward_scale.update(rewards, dones)
+        episode_return_sum += (infos["episode_return"] * dones).sum()
+        episode_length_sum += (infos["episode_length"] * dones).sum()
+        episode_count += dones.sum()
+        obs, critic_obs = next_obs, infos["critic_obs"]
+
+        if iteration >= first_update_iteration:
+            for _ in range(args.num_updates):
+                batch = buffer.sample(args.batch_size, args.num_steps, args.gamma)
+                if on_cuda:
+                    torch.compiler.cudagraph_mark_step_begin()
+                # clone: CUDA-graph outputs are overwritten by the next replay
+                update_metrics.update({k: v.clone() for k, v in update_critic(batch).items()})
+                counters["updates"] += 1
+                if counters["updates"] % args.policy_frequency == 0:
+                    update_metrics.update({k: v.clone() for k, v in update_actor(batch).items()})
+                agent.soft_update()
+            agent.set_learning_rates(iteration / total_iterations)
+        counters["iteration"] = iteration = iteration + 1
+        progress.update(args.num_envs)
+        interval_iterations += 1
+
+        done_training = iteration >= total_iterations
+        if args.eval_interval and iteration % args.eval_interval == 0 or done_training:
+            record = bool(args.render_interval) and (iteration % args.render_interval == 0 or done_training)
+            eval_return, eval_length, frames = evaluate(agent, eval_envs, record)
+            last_eval = (eval_return, eval_length)
+            if frames:
+                write_video(run_dir / f"eval_{iteration * args.num_envs}.mp4", frames, fps=50)
+        if args.log_interval and iteration % args.log_interval == 0 or done_training or (
+            args.eval_interval and iteration % args.eval_interval == 0
+        ):
+            elapsed = time.perf_counter() - interval_start
+            count = episode_count.item()
+            row = {
+                "env_steps": iteration * args.num_envs,
+                "iteration": iteration,
+                "wall_time_s": counters["wall_time_s"] + time.perf_counter() - iteration_start,
+                "env_steps_per_s": interval_iterations * args.num_envs / max(elapsed, 1e-9),
+                "train_return": episode_return_sum.item() / count if count else float("nan"),
+                "train_length": episode_length_sum.item() / count if count else float("nan"),
+                "eval_return": last_eval[0],
+                "eval_length": last_eval[1],
+                **{k: update_metrics[k].item() if k in update_metrics else float("nan") for k in UPDATE_METRICS},
+                "critic_lr": agent.critic_optimizer.param_groups[0]["lr"].item(),
+                "actor_lr": agent.actor_optimizer.param_groups[0]["lr"].item(),
+                **{f"env/{k}": v.float().mean().item() for k, v in infos["log"].items()},
+            }
+            logger.log(row)
+            progress.set_postfix(ret=f"{row['train_return']:.3g}", eval=f"{last_eval[0]:.3g}")
+            last_eval = (float("nan"), float("nan"))
+            episode_return_sum.zero_(), episode_length_sum.zero_(), episode_count.zero_()
+            interval_start, interval_iterations = time.perf_counter(), 0
+        if args.save_interval and iteration % args.save_interval == 0 and not done_training:
+            checkpoint_now(f"step_{iteration * args.num_envs}.pt")
+        counters["wall_time_s"] += time.perf_counter() - iteration_start
+    checkpoint_now("final.pt")
+    progress.close()
+    logger.close()
+    envs.close()
+    eval_envs.close()
+    return row
+
+
+def main(argv: list[str] | None = None) -> dict:
+    try:
+        args, checkpoint = parse_args(argv)
+        return train(args, checkpoint)
+    except (ConfigError, EnvError) as error:  # train() raises EnvError only while building envs
+        sys.exit(f"fast_sac.py: error: {error}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,945 @@
+"""PPO tuned for thousands of parallel envs: the on-policy baseline of the FastTD3 report.
+
+Differences from CleanRL's ppo_continuous_action.py (which follows the "37 implementation details"
+recipe for a few CPU envs), in the manner of rsl_rl and Brax PPO:
+- Thousands of envs step in lock-step on the training device. One *iteration* is a rollout of
+  ``num_steps_per_env`` steps of every env (short: 20-24 steps, not 2048), then ``num_epochs``
+  passes of ``num_minibatches`` minibatches over it. The rollout never leaves the device.
+- Asymmetric actor-critic: the critic MLP sees the env's ``critic_obs`` (privileged state on
+  Playground), the actor MLP only ``obs``. Separate networks, one Adam over both (as CleanRL).
+- Truncation is bootstrapped (rsl_rl's trick): where an episode hit its time limit the reward
+  gets ``+ gamma * V(final_critic_obs)``, the value of the state the env actually reached, where
+  rsl_rl uses V of the state before the step as a stand-in. Terminations are never bootstrapped,
+  and GAE never crosses an episode end. CleanRL treats truncation as termination.
+- The env loop runs only the actor; the critic scores the whole rollout afterwards in one batched
+  pass (values, final values, bootstrap value), which equals step-by-step scoring because the
+  networks and the normaliser do not change during a rollout.
+- The learning rate adapts to the KL between the rollout policy and the current one
+  (``schedule: adaptive``: divided by 1.5 above 2 x desired_kl, multiplied by 1.5 below
+  desired_kl / 2, kept within [min_lr, max_lr]; changed in place on the device, no host sync);
+  ``fixed`` (Brax, Playground) and ``linear`` (CleanRL's anneal to 0) are the alternatives.
+- The value loss is clipped around the rollout's values (``clip_value_loss``, as rsl_rl) and
+  advantages are normalised per minibatch; no reward normalisation, only ``reward_scale``
+  (Brax's reward_scaling).
+- Observation normalisation by running mean and variance for actor and critic. Its statistics
+  are frozen during an iteration and updated with the rollout's observations after the update
+  (the first rollout sees raw observations),
+  so the rollout's log-probs and values and the update's ratios, KL and value clipping all see
+  the same inputs (the first ratio of every iteration is exactly 1).
+- The Gaussian's log-std is one learnable vector (state-independent, as rsl_rl); actions are
+  sampled unbounded, the env gets clamp(a, -1, 1) and the log-prob is the unclamped sample's
+  (Brax uses a tanh-squashed Gaussian instead). The deterministic evaluation policy is the mean.
+- Speed: bf16 autocast and torch.compile (CUDA graphs with mode reduce-overhead), both
+  switchable; no host syncs in the loop except at logging intervals.
+
+Run ``python ppo_baseline.py --env T1JoystickFlatTerrain`` (defaults from hparams.yaml, section
+``ppo``; ``--help`` shows the values that will run for that env).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import math
+import os
+import random
+import sys
+import time
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+import yaml
+
+from envs import EnvError, check_env_options, make_env, resolve_env
+
+ALGORITHM = "ppo"
+SCRIPT = "ppo_baseline.py"
+HPARAMS_PATH = Path(__file__).resolve().parent / "hparams.yaml"
+
+
+@dataclass(kw_only=True)
+class Args:
+    """Every field's default comes from hparams.yaml (defaults -> suite -> task)."""
+
+    # --- run ---
+    env: str
+    """task: a MuJoCo Playground name (aliases like T1JoystickRough work), an HBLike-*/h1-*/h1hand-*
+    HumanoidBench id, or any gymnasium id"""
+    seed: int
+    """seed of torch, numpy, python and the envs"""
+    num_envs: int
+    """parallel training envs"""
+    num_eval_envs: int
+    """parallel evaluation envs (a separate env instance; each runs one episode per evaluation)"""
+    total_steps: int
+    """environment steps to train for, summed over all envs
+    (iterations = total_steps / (num_envs x num_steps_per_env))"""
+    device: Literal["auto", "cpu", "cuda"]
+    """training device; auto picks cuda when available"""
+    out: str | None = None
+    """run directory (config.yaml, metrics.csv, TensorBoard events, checkpoints/); default
+    runs/<env>__ppo__<seed>__<time>, or the resumed run's own directory"""
+    resume: str | None = None
+    """checkpoint to continue from; its config is the base and flags given here override it"""
+    log_interval: int
+    """iterations (rollout + update) between metrics rows (the only host syncs of the loop)"""
+    eval_interval: int
+    """iterations between evaluations of the deterministic policy (0: only at the end)"""
+    save_interval: int
+    """iterations between checkpoints (one is always written at the end)"""
+    render_interval: int
+    """iterations between MP4 videos of an evaluation episode (0: none)"""
+    compile: Literal["auto", "on", "off"]
+    """torch.compile the update and policy functions; auto: on for CUDA, off for CPU"""
+    amp: Literal["auto", "on", "off"]
+    """bf16 autocast; auto: on for CUDA, off for CPU"""
+    compile_mode: str
+    """torch.compile mode on CUDA ("reduce-overhead" captures CUDA graphs; "default" does not)"""
+    wandb_project: str | None
+    """also log to this Weights & Biases project (needs wandb installed)"""
+
+    # --- env options (a suite that cannot honour one refuses it) ---
+    episode_length: int | None
+    """override the task's episode length in env steps (None: the task's own)"""
+    domain_randomization: bool
+    """Playground: randomise physics per env with the task's domain randomiser"""
+    push_perturbations: bool
+    """Playground: random pushes (T1/G1/Go1 joystick tasks); off as in the report"""
+    tuned_reward: bool
+    """Playground T1/G1: the FastTD3-tuned reward scales (gait figure, sim-to-real)"""
+    physics_impl: str
+    """Playground physics backend: jax (MJX) or warp (needs warp-lang)"""
+    menagerie_path: str | None
+    """MuJoCo Menagerie checkout for robot models (default: $MENAGERIE_PATH)"""
+
+    # --- algorithm ---
+    gamma: float
+    """discount factor"""
+    gae_lambda: float
+    """lambda of generalised advantage estimation"""
+    num_steps_per_env: int
+    """rollout length: steps of every env per iteration (Brax: unroll_length)"""
+    num_epochs: int
+    """passes over each rollout (Brax: num_updates_per_batch)"""
+    num_minibatches: int
+    """minibatches per epoch; each holds num_envs x num_steps_per_env / num_minibatches transitions"""
+    learning_rate: float
+    """Adam learning rate (the start value of the adaptive and linear schedules)"""
+    schedule: Literal["adaptive", "fixed", "linear"]
+    """adaptive: from the KL to the rollout policy (rsl_rl); fixed; linear: decays to 0 at the end"""
+    desired_kl: float
+    """KL target of the adaptive schedule"""
+    min_lr: float
+    """lower bound of the adaptive learning rate"""
+    max_lr: float
+    """upper bound of the adaptive learning rate"""
+    clip_coef: float
+    """surrogate clipping: the ratio is clipped to [1 - clip_coef, 1 + clip_coef] (value clipping too)"""
+    clip_value_loss: bool
+    """clip the value prediction to within clip_coef of the rollout's value (pessimistic max loss)"""
+    value_loss_coef: float
+    """weight of the value loss mean((V - return)^2) (Brax's 0.5 x vf_loss_coefficient)"""
+    ent_coef: float
+    """weight of the entropy bonus"""
+    max_grad_norm: float
+    """clip the global gradient norm to this (0: no clipping)"""
+    actor_hidden_dims: tuple[int, ...]
+    """actor MLP widths"""
+    critic_hidden_dims: tuple[int, ...]
+    """critic MLP widths"""
+    activation: Literal["elu", "relu", "tanh", "silu"]
+    """hidden activation of both MLPs (rsl_rl: elu; Brax: silu, i.e. swish)"""
+    init_noise_std: float
+    """initial action std of the Gaussian policy (its log is learned, one value per action)"""
+    obs_normalization: bool
+    """normalise observations by running mean and variance"""
+    reward_scale: float
+    """rewards are multiplied by this before learning (logged returns are unscaled)"""
+
+
+# Fields that shape the networks or the meaning of a checkpoint: a resumed run keeps them.
+FROZEN_ON_RESUME = ("env", "actor_hidden_dims", "critic_hidden_dims", "activation", "obs_normalization")
+
+
+# ----------------------------------------------------------------------------------------------
+# Configuration: hparams.yaml layers, then the command line; bad input stops before any output.
+# ----------------------------------------------------------------------------------------------
+
+
+class ConfigError(ValueError):
+    """Bad hyperparameters or checkpoint; the message names the problem and the fix."""
+
+
+def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
+    """Merges defaults -> suites.<suite> -> tasks.<env> for this script (see hparams.yaml)."""
+    path = path or HPARAMS_PATH
+    with open(path) as f:
+        spec = yaml.safe_load(f)
+    script_names = {"fast_td3", "fast_sac", "ppo"}
+    fields = {f.name for f in dataclasses.fields(Args)}
+    config: dict = {}
+    layers = [("defaults", spec.get("defaults", {})), (f"suites.{suite}", spec.get("suites", {}).get(suite))]
+    layers.append((f"tasks.{env_name}", spec.get("tasks", {}).get(env_name)))
+    for where, layer in layers:
+        layer = layer or {}
+        # plain keys belong to whichever scripts have a field of that name; within a layer this
+        # script's own section wins over them, wherever it stands in the file
+        config.update({key: value for key, value in layer.items() if key in fields and key not in script_names})
+        own = layer.get(ALGORITHM) or {}
+        unknown = sorted(set(own) - fields)
+        if unknown:
+            raise ConfigError(f"{path.name}: {where}.{ALGORITHM} has unknown keys {unknown}; remove them")
+        config.update(own)
+    return config
+
+
+def _type_ok(value, hint) -> bool:
+    origin, params = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Union:
+        return any(_type_ok(value, p) for p in params)
+    if origin is Literal:
+        return value in params
+    if origin is tuple:
+        return isinstance(value, (list, tuple)) and all(_type_ok(v, params[0]) for v in value)
+    if hint is type(None):
+        return value is None
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, hint)
+
+
+def check_types(config: dict, source: str) -> dict:
+    hints = typing.get_type_hints(Args)
+    for key, value in config.items():
+        if key not in hints:
+            raise ConfigError(f"{source}: unknown key {key!r}; remove it")
+        if not _type_ok(value, hints[key]):
+            raise ConfigError(f"{source}: {key} must be {hints[key]}, got {value!r}")
+        if typing.get_origin(hints[key]) is tuple:
+            config[key] = tuple(value)
+    missing = [f.name for f in dataclasses.fields(Args) if f.name not in config and f.default is dataclasses.MISSING]
+    if missing:
+        raise ConfigError(f"{source}: no value for {missing}; add them to hparams.yaml")
+    return config
+
+
+def env_options_of(args: Args) -> dict:
+    return dict(
+        episode_length=args.episode_length,
+        domain_randomization=args.domain_randomization,
+        push_perturbations=args.push_perturbations,
+        tuned_reward=args.tuned_reward,
+        physics_impl=args.physics_impl,
+        menagerie_path=args.menagerie_path,
+    )
+
+
+def validate(args: Args) -> None:
+    """Impossible values, each with the fix."""
+    rollout = args.num_envs * args.num_steps_per_env
+    checks = [
+        (args.num_envs > 0, f"--num-envs must be positive, got {args.num_envs}"),
+        (args.num_eval_envs > 0, f"--num-eval-envs must be positive, got {args.num_eval_envs}"),
+        (args.num_steps_per_env >= 1, f"--num-steps-per-env must be at least 1, got {args.num_steps_per_env}"),
+        (args.total_steps >= rollout,
+         f"--total-steps {args.total_steps} must cover at least one rollout "
+         f"(num_envs x num_steps_per_env = {rollout})"),
+        (args.num_epochs >= 1, f"--num-epochs must be at least 1, got {args.num_epochs}"),
+        (1 <= args.num_minibatches <= rollout,
+         f"--num-minibatches must be between 1 and the rollout's {rollout} transitions "
+         f"(num_envs x num_steps_per_env), got {args.num_minibatches}"),
+        (0.0 < args.gamma <= 1.0, f"--gamma must be in (0, 1], got {args.gamma}"),
+        (0.0 <= args.gae_lambda <= 1.0, f"--gae-lambda must be in [0, 1], got {args.gae_lambda}"),
+        (args.learning_rate > 0, f"--learning-rate must be positive, got {args.learning_rate}"),
+        (0.0 < args.min_lr <= args.max_lr, f"need 0 < --min-lr ({args.min_lr}) <= --max-lr ({args.max_lr})"),
+        (args.schedule != "adaptive" or args.min_lr <= args.learning_rate <= args.max_lr,
+         f"--learning-rate {args.learning_rate} must lie in [--min-lr, --max-lr] = [{args.min_lr}, {args.max_lr}] "
+         "for the adaptive schedule"),
+        (args.schedule != "adaptive" or args.desired_kl > 0, f"--desired-kl must be positive, got {args.desired_kl}"),
+        (args.clip_coef > 0, f"--clip-coef must be positive, got {args.clip_coef}"),
+        (args.value_loss_coef >= 0, f"--value-loss-coef must be >= 0, got {args.value_loss_coef}"),
+        (args.max_grad_norm >= 0, f"--max-grad-norm must be >= 0 (0: no clipping), got {args.max_grad_norm}"),
+        (args.init_noise_std > 0, f"--init-noise-std must be positive, got {args.init_noise_std}"),
+        (args.reward_scale > 0, f"--reward-scale must be positive, got {args.reward_scale}"),
+        (len(args.actor_hidden_dims) > 0 and len(args.critic_hidden_dims) > 0, "hidden dims must not be empty"),
+        (min(args.actor_hidden_dims + args.critic_hidden_dims, default=1) > 0, "hidden dims must be positive"),
+        (min(args.log_interval, args.eval_interval, args.save_interval, args.render_interval) >= 0,
+         "intervals must be >= 0"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise ConfigError(message)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda was asked for but torch sees no CUDA device; use --device cpu")
+    check_env_options(args.env, **env_options_of(args))
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as error:  # unreadable, truncated or not a torch file
+        raise ConfigError(f"cannot read checkpoint {path}: {error}; pass a file written by {SCRIPT}") from None
+    if not isinstance(checkpoint, dict) or checkpoint.get("algorithm") != ALGORITHM:
+        raise ConfigError(f"{path} is not a {SCRIPT} checkpoint; pass a file from <run>/checkpoints/")
+    return checkpoint
+
+
+def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
+    """Resolves hparams.yaml for --env (or the checkpoint's config for --resume), then the CLI.
+
+    Returns the arguments and the loaded checkpoint (None for a fresh run).
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--env")
+    pre.add_argument("--resume")
+    known, _ = pre.parse_known_args(argv)
+    checkpoint = None
+    if known.resume:
+        checkpoint = load_checkpoint(known.resume)
+        base = dict(checkpoint["config"])
+        base["resume"] = known.resume
+    elif known.env:
+        canonical, suite = resolve_env(known.env)
+        base = check_types({**load_layers(canonical, suite), "env": canonical}, HPARAMS_PATH.name)
+    elif any(flag in argv for flag in ("-h", "--help")):
+        base = check_types({**load_layers("", ""), "env": "<required>"}, HPARAMS_PATH.name)
+    else:
+        raise ConfigError("pass --env NAME (for example --env T1JoystickRough) or --resume CHECKPOINT")
+    args = tyro.cli(Args, args=argv, default=Args(**base), prog=SCRIPT, description=__doc__)
+    if known.env:
+        args.env = resolve_env(args.env)[0]
+    if checkpoint is not None:
+        for key in FROZEN_ON_RESUME:
+            saved = checkpoint["config"][key]
+            if getattr(args, key) != (tuple(saved) if isinstance(saved, list) else saved):
+                raise ConfigError(
+                    f"--{key.replace('_', '-')} cannot change when resuming (the checkpoint has {saved!r}); "
+                    "start a new run instead"
+                )
+    validate(args)
+    return args, checkpoint
+
+
+# ----------------------------------------------------------------------------------------------
+# Networks
+# ----------------------------------------------------------------------------------------------
+
+ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh, "silu": nn.SiLU}
+
+
+def mlp(num_in: int, hidden_dims: tuple[int, ...], num_out: int, activation: str, out_gain: float) -> nn.Sequential:
+    layers, width = [], num_in
+    for hidden in hidden_dims:
+        layers += [nn.Linear(width, hidden), ACTIVATIONS[activation]()]
+        width = hidden
+    last = nn.Linear(width, num_out)
+    nn.init.orthogonal_(last.weight, out_gain)
+    nn.init.zeros_(last.bias)
+    return nn.Sequential(*layers, last)
+
+
+class Actor(nn.Module):
+    """Gaussian policy: an MLP for the mean, one learnable log-std per action (state-independent)."""
+
+    def __init__(self, num_obs: int, num_actions: int, hidden_dims: tuple[int, ...], activation: str,
+                 init_noise_std: float):
+        super().__init__()
+        # last layer at gain 0.01 (CleanRL): the initial mean is near zero, exploration comes from the std
+        self.net = mlp(num_obs, hidden_dims, num_actions, activation, out_gain=0.01)
+        self.log_std = nn.Parameter(torch.full((num_actions,), math.log(init_noise_std)))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs)
+
+
+class Critic(nn.Module):
+    """State-value MLP on the critic's observations."""
+
+    def __init__(self, num_critic_obs: int, hidden_dims: tuple[int, ...], activation: str):
+        super().__init__()
+        self.net = mlp(num_critic_obs, hidden_dims, 1, activation, out_gain=1.0)
+
+    def forward(self, critic_obs: torch.Tensor) -> torch.Tensor:
+        return self.net(critic_obs).squeeze(-1)
+
+
+LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def gaussian_log_prob(actions: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """Log-density of a diagonal Gaussian, summed over the action dimensions."""
+    return (-0.5 * ((actions - mean) * torch.exp(-log_std)) ** 2 - log_std - LOG_SQRT_2PI).sum(-1)
+
+
+def gaussian_kl(old_mean, old_log_std, mean, log_std) -> torch.Tensor:
+    """KL(old || new) of diagonal Gaussians, summed over the action dimensions."""
+    var_ratio = torch.exp(2.0 * (old_log_std - log_std))
+    mean_term = (old_mean - mean) ** 2 * torch.exp(-2.0 * log_std)
+    return (log_std - old_log_std + 0.5 * (var_ratio + mean_term) - 0.5).sum(-1)
+
+
+# ----------------------------------------------------------------------------------------------
+# The PPO pieces: GAE, the clipped losses, the adaptive learning rate
+# ----------------------------------------------------------------------------------------------
+
+
+def compute_gae(
+    rewards: torch.Tensor,
+    values: torch.Tensor,
+    dones: torch.Tensor,
+    time_outs: torch.Tensor,
+    final_values: torch.Tensor,
+    last_values: torch.Tensor,
+    gamma: float,
+    gae_lambda: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Generalised advantage estimates and returns (advantage + value) of a rollout.
+
+    All [T, N] except ``last_values`` [N]: V of the observation after the rollout's last step.
+    ``dones``: an episode ended at step t (terminated or truncated); ``time_outs``: it was
+    truncated, and ``final_values[t]`` is V of the state it reached. A truncated step's reward gets
+    ``+ gamma * final_values`` (so the cut-off future still counts), a terminated one gets nothing,
+    and neither looks past the episode end: the next step belongs to a new episode.
+    """
+    rewards = rewards + gamma * final_values * time_outs
+    not_done = (~dones).float()
+    advantages = torch.zeros_like(values)
+    advantage = torch.zeros_like(last_values)
+    next_values = last_values
+    for t in reversed(range(values.shape[0])):
+        delta = rewards[t] + gamma * next_values * not_done[t] - values[t]
+        advantage = delta + gamma * gae_lambda * not_done[t] * advantage
+        advantages[t] = advantage
+        next_values = values[t]
+    return advantages, advantages + values
+
+
+def clipped_surrogate_loss(
+    log_probs: torch.Tensor, old_log_probs: torch.Tensor, advantages: torch.Tensor, clip_coef: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """PPO's clipped objective as a loss (to minimise), and the fraction of clipped samples.
+
+    mean(max(-A r, -A clip(r, 1 - eps, 1 + eps))), r = exp(log_prob - old_log_prob): a sample
+    whose ratio is already past the clip range in the direction its advantage pushes contributes
+    no gradient.
+    """
+    ratio = torch.exp(log_probs - old_log_probs)
+    unclipped = -advantages * ratio
+    clipped = -advantages * ratio.clamp(1.0 - clip_coef, 1.0 + clip_coef)
+    clip_fraction = ((ratio - 1.0).abs() > clip_coef).float().mean()
+    return torch.maximum(unclipped, clipped).mean(), clip_fraction
+
+
+def value_loss_fn(values, old_values, returns, clip_coef: float, clip: bool) -> torch.Tensor:
+    """mean((V - R)^2); clipped: the larger of that and the loss of V clipped to old V +- clip_coef."""
+    loss = (values - returns) ** 2
+    if clip:
+        clipped = old_values + (values - old_values).clamp(-clip_coef, clip_coef)
+        loss = torch.maximum(loss, (clipped - returns) ** 2)
+    return loss.mean()
+
+
+def adapt_learning_rate(lr: torch.Tensor, kl: torch.Tensor, desired_kl: float, min_lr: float, max_lr: float) -> None:
+    """rsl_rl's KL-adaptive rule, in place on the device (no host sync)."""
+    lower = torch.clamp(lr / 1.5, min=min_lr)
+    higher = torch.clamp(lr * 1.5, max=max_lr)
+    new = torch.where(kl > 2.0 * desired_kl, lower, torch.where((kl < 0.5 * desired_kl) & (kl > 0), higher, lr))
+    lr.copy_(new)
+
+
+# ----------------------------------------------------------------------------------------------
+# Rollout storage and normalisation
+# ----------------------------------------------------------------------------------------------
+
+
+class RolloutStorage:
+    """One rollout, [num_steps, num_envs, ...], on the training device.
+
+    The env loop writes only what stepping produces (observations, the sampled actions and their
+    means, rewards, episode ends); values and log-probs are filled in afterwards by one batched
+    pass over the whole rollout (:meth:`PPO.score_rollout`).
+    """
+
+    def __init__(self, num_steps, num_envs, num_obs, num_critic_obs, num_actions, device):
+        shape = (num_steps, num_envs)
+        self.num_steps, self.num_envs = num_steps, num_envs
+        self.obs = torch.zeros(*shape, num_obs, device=device)
+        self.critic_obs = torch.zeros(*shape, num_critic_obs, device=device)
+        # the critic obs each step reached before any automatic reset, and the one after the last step
+        self.final_critic_obs = torch.zeros(*shape, num_critic_obs, device=device)
+        self.last_critic_obs = torch.zeros(num_envs, num_critic_obs, device=device)
+        self.actions = torch.zeros(*shape, num_actions, device=device)
+        self.means = torch.zeros(*shape, num_actions, device=device)
+        self.log_probs = torch.zeros(*shape, device=device)
+        self.values = torch.zeros(*shape, device=device)
+        self.rewards = torch.zeros(*shape, device=device)
+        self.dones = torch.zeros(*shape, dtype=torch.bool, device=device)
+        self.time_outs = torch.zeros(*shape, dtype=torch.bool, device=device)
+        self.final_values = torch.zeros(*shape, device=device)
+        self.advantages = torch.zeros(*shape, device=device)
+        self.returns = torch.zeros(*shape, device=device)
+        self.old_log_std = torch.zeros(num_actions, device=device)
+
+    def compute_returns(self, score_rollout, gamma: float, gae_lambda: float) -> None:
+        """Values, final values and log-probs from ``score_rollout``, then GAE."""
+        values, final_values, last_values, log_probs = score_rollout(
+            self.critic_obs, self.final_critic_obs, self.last_critic_obs, self.actions, self.means, self.old_log_std
+        )
+        self.values.copy_(values)
+        self.final_values.copy_(final_values)
+        self.log_probs.copy_(log_probs)
+        advantages, returns = compute_gae(self.rewards, self.values, self.dones, self.time_outs,
+                                          self.final_values, last_values, gamma, gae_lambda)
+        self.advantages.copy_(advantages)
+        self.returns.copy_(returns)
+
+    def minibatches(self, num_epochs: int, num_minibatches: int):
+        """Yields num_epochs x num_minibatches dicts of equally sized, shuffled transitions
+        (a remainder that does not fill a minibatch sits out that epoch)."""
+        total = self.num_steps * self.num_envs
+        size = total // num_minibatches
+        flat = {k: getattr(self, k).flatten(0, 1) for k in ("obs", "critic_obs", "actions", "means", "log_probs",
+                                                            "values", "advantages", "returns")}
+        for _ in range(num_epochs):
+            order = torch.randperm(total, device=self.obs.device)
+            for i in range(num_minibatches):
+                index = order[i * size:(i + 1) * size]
+                batch = {k: v[index] for k, v in flat.items()}
+                batch["old_log_std"] = self.old_log_std
+                yield batch
+
+
+class RunningNorm(nn.Module):
+    """Running mean and variance over all observations seen (Chan et al.'s parallel update)."""
+
+    def __init__(self, size: int, eps: float = 1e-2):
+        super().__init__()
+        self.eps = eps
+        self.register_buffer("mean", torch.zeros(size))
+        self.register_buffer("var", torch.ones(size))
+        self.register_buffer("count", torch.zeros(()))
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        batch_mean, batch_var, n = x.mean(0), x.var(0, unbiased=False), x.shape[0]
+        total = self.count + n
+        delta = batch_mean - self.mean
+        self.var.copy_((self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total)
+        self.mean.add_(delta * n / total)
+        self.count.copy_(total)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / (self.var.sqrt() + self.eps)
+
+
+# ----------------------------------------------------------------------------------------------
+# The agent: networks, optimiser and the update functions
+# ----------------------------------------------------------------------------------------------
+
+
+class PPO(nn.Module):
+    def __init__(self, args: Args, num_obs: int, num_critic_obs: int, num_actions: int, device):
+        super().__init__()
+        self.args = args
+        self.device = torch.device(device)
+        self.actor = Actor(num_obs, num_actions, args.actor_hidden_dims, args.activation, args.init_noise_std)
+        self.critic = Critic(num_critic_obs, args.critic_hidden_dims, args.activation)
+        self.obs_norm = RunningNorm(num_obs)
+        self.critic_obs_norm = RunningNorm(num_critic_obs)
+        self.to(device)
+        on_cuda = self.device.type == "cuda"
+        # lr as a device tensor: the adaptive rule changes it inside the (compiled) update, the
+        # linear schedule between updates, neither with a host sync or a recompile; capturable
+        # fused Adam keeps the step on the GPU (CUDA-graph safe).
+        self.optimizer = torch.optim.Adam(
+            self.parameters(), lr=torch.tensor(args.learning_rate, device=device), capturable=on_cuda, fused=on_cuda
+        )
+        self.autocast = dict(device_type=self.device.type, dtype=torch.bfloat16, enabled=False)
+
+    @property
+    def lr(self) -> torch.Tensor:
+        return self.optimizer.param_groups[0]["lr"]
+
+    def normalize(self, obs: torch.Tensor, critic_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if not self.args.obs_normalization:
+            return obs, critic_obs
+        return self.obs_norm(obs), self.critic_obs_norm(critic_obs)
+
+    @torch.no_grad()
+    def update_normalizers(self, obs: torch.Tensor, critic_obs: torch.Tensor) -> None:
+        if self.args.obs_normalization:
+            self.obs_norm.update(obs)
+            self.critic_obs_norm.update(critic_obs)
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        """Deterministic action (the mean, clamped to the contract's [-1, 1]) for normalised obs."""
+        with torch.autocast(**self.autocast):
+            return self.actor(obs).float().clamp(-1.0, 1.0)
+
+    @torch.no_grad()
+    def explore(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Samples actions for raw obs; returns the unclamped sample (the env gets it clamped) and the mean."""
+        obs = self.obs_norm(obs) if self.args.obs_normalization else obs
+        with torch.autocast(**self.autocast):
+            mean = self.actor(obs).float()
+        return mean + torch.randn_like(mean) * self.actor.log_std.exp(), mean
+
+    @torch.no_grad()
+    def score_rollout(self, critic_obs, final_critic_obs, last_critic_obs, actions, means, old_log_std):
+        """One batched pass over a rollout (raw observations): V of every step's critic obs, of the
+        state each step reached (final_critic_obs), of the obs after the last step, and the log-probs
+        of the sampled actions. The policy and the normaliser did not change during the rollout, so
+        this equals computing them step by step, in 1 critic call instead of 2 per step."""
+        steps, envs = critic_obs.shape[:2]
+        inputs = torch.cat([critic_obs.flatten(0, 1), final_critic_obs.flatten(0, 1), last_critic_obs])
+        inputs = self.critic_obs_norm(inputs) if self.args.obs_normalization else inputs
+        with torch.autocast(**self.autocast):
+            all_values = self.critic(inputs).float()
+        values, final_values = all_values[: 2 * steps * envs].view(2, steps, envs).unbind(0)
+        return values, final_values, all_values[2 * steps * envs:], gaussian_log_prob(actions, means, old_log_std)
+
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """One gradient step on a minibatch (normalised here with the rollout's statistics)."""
+        args = self.args
+        obs, critic_obs = self.normalize(batch["obs"], batch["critic_obs"])
+        with torch.autocast(**self.autocast):
+            mean = self.actor(obs).float()
+            values = self.critic(critic_obs).float()
+        log_std = self.actor.log_std
+        log_probs = gaussian_log_prob(batch["actions"], mean, log_std)
+        entropy = (log_std + 0.5 + LOG_SQRT_2PI).sum()  # the same for every state
+        advantages = batch["advantages"]
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        policy_loss, clip_fraction = clipped_surrogate_loss(log_probs, batch["log_probs"], advantages, args.clip_coef)
+        value_loss = value_loss_fn(values, batch["values"], batch["returns"], args.clip_coef, args.clip_value_loss)
+        loss = policy_loss + args.value_loss_coef * value_loss - args.ent_coef * entropy
+        with torch.no_grad():
+            kl = gaussian_kl(batch["means"], batch["old_log_std"], mean, log_std).mean()
+            if args.schedule == "adaptive":  # before the step, as rsl_rl and Brax
+                adapt_learning_rate(self.lr, kl, args.desired_kl, args.min_lr, args.max_lr)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        max_norm = args.max_grad_norm if args.max_grad_norm > 0 else float("inf")
+        grad_norm = nn.utils.clip_grad_norm_(self.parameters(), max_norm)
+        self.optimizer.step()
+        return {
+            "policy_loss": policy_loss.detach(),
+            "value_loss": value_loss.detach(),
+            "entropy": entropy.detach(),
+            "kl": kl,
+            "clip_fraction": clip_fraction,
+            "grad_norm": grad_norm.detach(),
+        }
+
+    @torch.no_grad()
+    def set_learning_rate(self, progress: float) -> None:
+        """The linear schedule: learning_rate at progress 0 down to 0 at progress 1."""
+        self.lr.fill_(self.args.learning_rate * (1.0 - min(max(progress, 0.0), 1.0)))
+
+    def full_state(self) -> dict:
+        return {"modules": self.state_dict(), "optimizer": self.optimizer.state_dict()}
+
+    def load_full_state(self, state: dict) -> None:
+        self.load_state_dict(state["modules"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        # the saved lr (a tensor, loaded onto the CPU) becomes a device tensor again
+        for group in self.optimizer.param_groups:
+            group["lr"] = torch.tensor(float(group["lr"]), device=self.device)
+
+
+# ----------------------------------------------------------------------------------------------
+# Run directory: metrics (CSV + TensorBoard + optional wandb), checkpoints, videos
+# ----------------------------------------------------------------------------------------------
+
+
+class MetricsLogger:
+    """One row per log call to metrics.csv (columns fixed by the first row), TensorBoard, wandb."""
+
+    def __init__(self, run_dir: Path, args: Args):
+        self.csv_path = run_dir / "metrics.csv"
+        self.columns: list[str] | None = None
+        if self.csv_path.exists():  # a resumed run appends under its existing header
+            with open(self.csv_path) as f:
+                self.columns = next(csv.reader(f), None)
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.tensorboard = SummaryWriter(str(run_dir))
+        self.wandb = None
+        if args.wandb_project:
+            import wandb
+
+            self.wandb = wandb.init(project=args.wandb_project, config=dataclasses.asdict(args), dir=str(run_dir))
+
+    def log(self, row: dict[str, float]) -> None:
+        if self.columns is None:
+            self.columns = list(row)
+            with open(self.csv_path, "w", newline="") as f:
+                csv.writer(f).writerow(self.columns)
+        with open(self.csv_path, "a", newline="") as f:
+            csv.DictWriter(f, self.columns, extrasaction="ignore").writerow(row)
+        for key, value in row.items():
+            if key != "env_steps" and isinstance(value, (int, float)) and math.isfinite(value):
+                self.tensorboard.add_scalar(key, value, row["env_steps"])
+        if self.wandb is not None:
+            self.wandb.log(row, step=int(row["env_steps"]))
+
+    def close(self) -> None:
+        self.tensorboard.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
+def save_checkpoint(path: Path, agent: PPO, args: Args, counters: dict) -> None:
+    """Everything needed to resume (PPO keeps no data across iterations). Written to a temporary
+    file, then renamed, so a crash mid-write never leaves a truncated checkpoint behind."""
+    state = {
+        "algorithm": ALGORITHM,
+        "config": dataclasses.asdict(args),
+        "agent": agent.full_state(),
+        "counters": counters,
+        "rng": {
+            "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+            "numpy": np.random.get_state(),
+            "python": random.getstate(),
+        },
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def restore_rng(rng: dict) -> None:
+    torch.set_rng_state(rng["torch"])
+    if rng["cuda"] is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(rng["cuda"])
+    np.random.set_state(rng["numpy"])
+    random.setstate(rng["python"])
+
+
+def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
+    try:
+        import imageio.v2 as imageio
+
+        imageio.mimwrite(path, frames, fps=fps, macro_block_size=1)
+    except Exception as error:  # no imageio / ffmpeg: a notice, not a crash
+        print(f"video skipped: cannot write {path.name} ({error}); pip install 'imageio[ffmpeg]'")
+
+
+@torch.no_grad()
+def evaluate(agent: PPO, policy, eval_envs, record: bool) -> tuple[float, float, list[np.ndarray]]:
+    """Runs every eval env for one episode with the deterministic policy; returns the mean return,
+    the mean length and (if ``record``) the frames of eval env 0."""
+    obs, critic_obs = eval_envs.reset()
+    finished = torch.zeros(eval_envs.num_envs, dtype=torch.bool, device=obs.device)
+    returns = torch.zeros(eval_envs.num_envs, device=obs.device)
+    lengths = torch.zeros(eval_envs.num_envs, device=obs.device)
+    frames: list[np.ndarray] = []
+    # envs with no time limit would never finish: cap them at 1000 steps
+    for _ in range(eval_envs.max_episode_length or 1000):
+        if record:
+            try:
+                frames.append(eval_envs.render())
+            except NotImplementedError as reason:
+                print(f"video skipped: {reason}")
+                record, frames = False, []
+        actions = policy(agent.normalize(obs, critic_obs)[0]).clone()
+        obs, _, dones, infos = eval_envs.step(actions)
+        newly_done = dones & ~finished
+        returns = torch.where(newly_done, infos["episode_return"], returns)
+        lengths = torch.where(newly_done, infos["episode_length"].float(), lengths)
+        finished |= dones
+        critic_obs = infos["critic_obs"]
+        if finished.all():
+            break
+    # envs still running at the cap count with their return so far
+    returns = torch.where(finished, returns, infos["episode_return"])
+    return returns.mean().item(), lengths.mean().item(), frames
+
+
+# ----------------------------------------------------------------------------------------------
+# Training
+# ----------------------------------------------------------------------------------------------
+
+
+def train(args: Args, checkpoint: dict | None = None) -> dict:
+    """Trains and returns the last logged metrics row."""
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          ("cpu" if args.device == "auto" else args.device))
+    on_cuda = device.type == "cuda"
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    env_options = env_options_of(args)
+    envs = make_env(args.env, args.num_envs, args.seed, device, **env_options)
+    # Evaluation never runs on the training envs: their episodes would be cut.
+    eval_envs = make_env(
+        args.env, args.num_eval_envs, args.seed + 10_000, device, render=args.render_interval > 0, **env_options
+    )
+
+    agent = PPO(args, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
+    storage = RolloutStorage(args.num_steps_per_env, args.num_envs, envs.num_obs, envs.num_critic_obs,
+                             envs.num_actions, device)
+    counters = {"iteration": 0, "updates": 0, "wall_time_s": 0.0}
+    if checkpoint is not None:
+        agent.load_full_state(checkpoint["agent"])
+        counters.update(checkpoint["counters"])
+        restore_rng(checkpoint["rng"])
+    steps_per_iteration = args.num_envs * args.num_steps_per_env
+    total_iterations = max(1, args.total_steps // steps_per_iteration)
+
+    # --- speed switches, applied once the functions exist ---
+    use_amp = args.amp == "on" or (args.amp == "auto" and on_cuda)
+    agent.autocast["enabled"] = use_amp
+    update, explore, score_rollout, policy = agent.update, agent.explore, agent.score_rollout, agent.act
+    use_compile = args.compile == "on" or (args.compile == "auto" and on_cuda)
+    if use_compile:
+        mode = args.compile_mode if on_cuda else None
+        update = torch.compile(update, mode=mode)
+        explore = torch.compile(explore, mode=mode)
+        score_rollout = torch.compile(score_rollout, mode=mode)
+        policy = torch.compile(policy, mode=mode)
+    graphs = use_compile and on_cuda  # CUDA-graph outputs are overwritten by the next replay: copy them out first
+
+    def step_begin() -> None:
+        if graphs:
+            torch.compiler.cudagraph_mark_step_begin()
+
+    run_dir = Path(args.out) if args.out else (
+        Path(args.resume).resolve().parent.parent if args.resume
+        else Path("runs") / f"{args.env}__{ALGORITHM}__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
+    )
+    (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+    with open(run_dir / "config.yaml", "w") as f:
+        yaml.safe_dump({k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(args).items()}, f)
+    logger = MetricsLogger(run_dir, args)
+    print(f"{ALGORITHM}: {args.env} on {device}, {args.num_envs} envs x {args.num_steps_per_env} steps, "
+          f"{total_iterations} iterations -> {run_dir}")
+
+    from tqdm import tqdm
+
+    progress = tqdm(total=total_iterations * steps_per_iteration, initial=counters["iteration"] * steps_per_iteration,
+                    unit="step", unit_scale=True, dynamic_ncols=True, mininterval=1.0)
+    obs, critic_obs = envs.reset()
+    # Episode statistics accumulate on the device and are read only at logging time.
+    episode_return_sum = torch.zeros((), device=device)
+    episode_length_sum = torch.zeros((), device=device)
+    episode_count = torch.zeros((), device=device)
+    metric_sums: dict[str, torch.Tensor] = {}
+    metric_count = 0
+    row: dict[str, float] = {}
+    last_eval = (float("nan"), float("nan"))
+    interval_start, interval_iterations = time.perf_counter(), 0
+    updates_per_iteration = args.num_epochs * args.num_minibatches
+
+    def checkpoint_now(name: str) -> None:
+        save_checkpoint(run_dir / "checkpoints" / name, agent, args, dict(counters))
+
+    while counters["iteration"] < total_iterations:
+        iteration_start = time.perf_counter()  # wall time counts everything: rollout, updates, evals, saves
+        iteration = counters["iteration"]
+        if args.schedule == "linear":
+            agent.set_learning_rate(iteration / total_iterations)
+
+        # --- rollout: the normaliser and the policy stay fixed until the update ---
+        with torch.no_grad():
+            storage.old_log_std.copy_(agent.actor.log_std)
+            for t in range(args.num_steps_per_env):
+                step_begin()
+                actions, means = explore(obs)
+                storage.actions[t], storage.means[t] = actions, means  # copied out before the next replay
+                storage.obs[t], storage.critic_obs[t] = obs, critic_obs
+                obs, rewards, dones, infos = envs.step(storage.actions[t].clamp(-1.0, 1.0))
+                critic_obs = infos["critic_obs"]
+                storage.final_critic_obs[t] = infos["final_critic_obs"]
+                storage.rewards[t] = rewards * args.reward_scale
+                storage.dones[t], storage.time_outs[t] = dones, infos["time_outs"]
+                episode_return_sum += (infos["episode_return"] * dones).sum()
+                episode_length_sum += (infos["episode_length"] * dones).sum()
+                episode_count += dones.sum()
+            storage.last_critic_obs.copy_(critic_obs)
+            step_begin()
+            storage.compute_returns(score_rollout, args.gamma, args.gae_lambda)
+
+        # --- update ---
+        for batch in storage.minibatches(args.num_epochs, args.num_minibatches):
+            step_begin()
+            for key, value in update(batch).items():
+                metric_sums[key] = metric_sums[key] + value if key in metric_sums else value.clone()
+        metric_count += updates_per_iteration
+        counters["updates"] += updates_per_iteration
+        agent.update_normalizers(storage.obs.flatten(0, 1), storage.critic_obs.flatten(0, 1))
+
+        counters["iteration"] = iteration = iteration + 1
+        progress.update(steps_per_iteration)
+        interval_iterations += 1
+
+        done_training = iteration >= total_iterations
+        if args.eval_interval and iteration % args.eval_interval == 0 or done_training:
+            record = bool(args.render_interval) and (iteration % args.render_interval == 0 or done_training)
+            eval_return, eval_length, frames = evaluate(agent, policy, eval_envs, record)
+            last_eval = (eval_return, eval_length)
+            if frames:
+                write_video(run_dir / f"eval_{iteration * steps_per_iteration}.mp4", frames, fps=50)
+        if args.log_interval and iteration % args.log_interval == 0 or done_training or (
+            args.eval_interval and iteration % args.eval_interval == 0
+        ):
+            elapsed = time.perf_counter() - interval_start
+            count = episode_count.item()
+            row = {
+                "env_steps": iteration * steps_per_iteration,
+                "iteration": iteration,
+                "wall_time_s": counters["wall_time_s"] + time.perf_counter() - iteration_start,
+                "env_steps_per_s": interval_iterations * steps_per_iteration / max(elapsed, 1e-9),
+                "iteration_s": elapsed / max(interval_iterations, 1),
+                "train_return": episode_return_sum.item() / count if count else float("nan"),
+                "train_length": episode_length_sum.item() / count if count else float("nan"),
+                "eval_return": last_eval[0],
+                "eval_length": last_eval[1],
+                **{k: v.item() / max(metric_count, 1) for k, v in metric_sums.items()},
+                "learning_rate": agent.lr.item(),
+                "action_std": agent.actor.log_std.exp().mean().item(),
+                **{f"env/{k}": v.float().mean().item() for k, v in infos["log"].items()},
+            }
+            logger.log(row)
+            progress.set_postfix(ret=f"{row['train_return']:.3g}", eval=f"{last_eval[0]:.3g}")
+            last_eval = (float("nan"), float("nan"))
+            episode_return_sum.zero_(), episode_length_sum.zero_(), episode_count.zero_()
+            metric_sums, metric_count = {}, 0
+            interval_start, interval_iterations = time.perf_counter(), 0
+        if args.save_interval and iteration % args.save_interval == 0 and not done_training:
+            checkpoint_now(f"step_{iteration * steps_per_iteration}.pt")
+        counters["wall_time_s"] += time.perf_counter() - iteration_start
+    checkpoint_now("final.pt")
+    progress.close()
+    logger.close()
+    envs.close()
+    eval_envs.close()
+    return row
+
+
+def main(argv: list[str] | None = None) -> dict:
+    try:
+        args, checkpoint = parse_args(argv)
+    except (ConfigError, EnvError) as error:
+        sys.exit(f"{SCRIPT}: error: {error}")
+    try:
+        return train(args, checkpoint)
+    except EnvError as error:  # raised while building the envs (a missing robot model, say): before any output
+        sys.exit(f"{SCRIPT}: error: {error}")
+
+
+if __name__ == "__main__":
+    main()

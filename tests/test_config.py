@@ -1,0 +1,56 @@
+"""hparams.yaml holds no stale entries, and each script resolves its layers as documented."""
+
+from pathlib import Path
+
+import yaml
+
+import fast_sac
+import fast_td3
+import ppo_baseline
+
+SCRIPTS = {"fast_td3": fast_td3, "fast_sac": fast_sac, "ppo": ppo_baseline}
+SPEC = yaml.safe_load((Path(__file__).resolve().parents[1] / "hparams.yaml").read_text())
+
+
+def layers():
+    yield "defaults", SPEC["defaults"]
+    for name, layer in SPEC["suites"].items():
+        yield f"suites.{name}", layer
+    for name, layer in SPEC["tasks"].items():
+        yield f"tasks.{name}", layer
+
+
+def fields(module):
+    return set(module.Args.__dataclass_fields__)
+
+
+def test_every_plain_key_is_a_field_of_some_script():
+    known = set().union(*(fields(m) for m in SCRIPTS.values()))
+    for where, layer in layers():
+        plain = {k for k in layer if k not in SCRIPTS}
+        assert plain <= known, f"{where}: {sorted(plain - known)} are read by no script"
+
+
+def test_every_script_section_key_is_a_field_of_that_script():
+    for where, layer in layers():
+        for script, module in SCRIPTS.items():
+            section = set(layer.get(script) or {})
+            assert section <= fields(module), f"{where}.{script}: {sorted(section - fields(module))}"
+
+
+def test_layers_resolve_in_order_with_the_script_section_winning():
+    config = fast_td3.load_layers("LeapCubeReorient", "playground")
+    assert config["num_envs"] == 1024 and config["buffer_size"] == 10240  # suite
+    assert config["gamma"] == 0.99 and config["num_steps"] == 3 and config["use_cdq"] is False  # task
+    assert config["batch_size"] == 32768  # defaults
+    task_names = [name for name in SPEC["tasks"] if name.startswith(("T1", "G1"))]
+    assert task_names == ["T1JoystickFlatTerrain", "T1JoystickRoughTerrain", "G1JoystickFlatTerrain",
+                          "G1JoystickRoughTerrain"]
+
+
+def test_every_script_gets_a_complete_config_for_each_suite():
+    for module in SCRIPTS.values():
+        for env, suite in (("Pendulum-v1", "gymnasium"), ("T1JoystickFlatTerrain", "playground"),
+                           ("HBLike-H1Walk-v0", "humanoidbench")):
+            config = module.check_types({**module.load_layers(env, suite), "env": env}, "hparams.yaml")
+            module.Args(**config)

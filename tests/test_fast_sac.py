@@ -156,16 +156,21 @@ def test_fixed_alpha_without_autotune():
 # --- the soft distributional target -----------------------------------------------------------
 
 
-def test_soft_target_shifts_the_support_by_minus_alpha_log_pi(monkeypatch):
-    # support at the integers -5..5; target critics put all mass on z = 2 (critic 0) and z = 4 (critic 1)
-    args = small_args(v_min=-5.0, v_max=5.0, num_atoms=11, init_alpha=0.5)
-    agent = fast_sac.FastSAC(args, 3, 3, 1, "cpu")
+def make_constant(critic):
+    """On the support -5..5, critic 0 puts all mass on z = 2 and critic 1 on z = 4, for every input."""
     with torch.no_grad():
-        last = agent.target_critic.net[-1]
+        last = critic.net[-1]
         last.weight.zero_()
         last.bias.fill_(-50.0)
         last.bias[0, 0, 7] = 50.0
         last.bias[1, 0, 9] = 50.0
+
+
+def test_soft_target_shifts_the_support_by_minus_alpha_log_pi(monkeypatch):
+    # support at the integers -5..5; target critics put all mass on z = 2 (critic 0) and z = 4 (critic 1)
+    args = small_args(v_min=-5.0, v_max=5.0, num_atoms=11, init_alpha=0.5)
+    agent = fast_sac.FastSAC(args, 3, 3, 1, "cpu")
+    make_constant(agent.target_critic)
     batch = random_batch(4)
     batch["rewards"] = torch.tensor([1.0, 1.0, 1.0, -1.0])
     batch["bootstrap"] = torch.tensor([1.0, 1.0, 0.0, 1.0])
@@ -198,12 +203,7 @@ def constant_critic_agent(args):
     """An agent whose online critics say Q = 2 (critic 0) and Q = 4 (critic 1) for every input."""
     torch.manual_seed(0)
     agent = fast_sac.FastSAC(args, 3, 3, 1, "cpu")
-    with torch.no_grad():
-        last = agent.critic.net[-1]
-        last.weight.zero_()
-        last.bias.fill_(-50.0)
-        last.bias[0, 0, 7] = 50.0
-        last.bias[1, 0, 9] = 50.0
+    make_constant(agent.critic)
     return agent
 
 

@@ -17,6 +17,7 @@ defaults:
   num_envs: 128
   num_eval_envs: 16
   total_steps: 19_200_000        # 150k iterations x 128 envs
+  max_wall_time_s: 0             # 0: no wall-clock limit
   log_interval: 100
   eval_interval: 5000
   save_interval: 5000

@@ -9,6 +9,7 @@ truncation flag as ``TimeLimit.truncated``; both become the contract's ``final_o
 
 from __future__ import annotations
 
+import signal
 from collections.abc import Callable
 
 import gymnasium as gym
@@ -20,7 +21,7 @@ from envs.base import EpisodeTracker, VecEnv
 
 
 def _make_single(
-    env_id: str, episode_length: int | None, render: bool, make_kwargs: dict
+    env_id: str, episode_length: int | None, render: bool, make_kwargs: dict, in_worker: bool
 ) -> Callable[[], gym.Env]:
     # Resolved here, in the parent: SubprocVecEnv workers start as fresh processes (forkserver or
     # spawn) that have not run the imports registering lazily-registered ids (envs.hblike,
@@ -28,6 +29,11 @@ def _make_single(
     env_spec = gym.spec(env_id)
 
     def thunk() -> gym.Env:
+        if in_worker:
+            # Ctrl-C and SIGTERM reach the whole process group; the training script catches them,
+            # writes a checkpoint and then closes the workers, so they must not die first.
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
         kwargs = dict(make_kwargs)
         if render:
             kwargs["render_mode"] = "rgb_array"
@@ -56,8 +62,9 @@ class GymVecEnv(VecEnv):
         make_kwargs: dict | None = None,
     ):
         """``make_kwargs`` go to ``gymnasium.make`` in every worker."""
-        thunks = [_make_single(env_id, episode_length, render, make_kwargs or {}) for _ in range(num_envs)]
-        self.envs = SubprocVecEnv(thunks) if num_envs > 1 else DummyVecEnv(thunks)
+        in_worker = num_envs > 1
+        thunks = [_make_single(env_id, episode_length, render, make_kwargs or {}, in_worker) for _ in range(num_envs)]
+        self.envs = SubprocVecEnv(thunks) if in_worker else DummyVecEnv(thunks)
         self.envs.seed(seed)  # worker i gets seed + i
         self.device = torch.device(device)
         self.num_envs = num_envs

@@ -71,6 +71,7 @@ def run_bad(argv, capsys):
          "--batch-size 5000 is larger than the replay buffer holds (buffer_size x num_envs = 400)"),
         (["--v-min", "5", "--v-max", "5"], "--v-min (5.0) must be below --v-max (5.0)"),
         (["--num-steps", "0"], "--num-steps must be at least 1, got 0"),
+        (["--max-wall-time-s", "-1"], "--max-wall-time-s must be >= 0 (0: no limit), got -1.0"),
         (["--domain-randomization"], "--domain-randomization True is not supported by gymnasium envs"),
     ],
 )
@@ -144,3 +145,49 @@ def test_missing_env_says_what_to_pass(capsys):
     assert run_bad([], capsys) == (
         "fast_td3.py: error: pass --env NAME (for example --env T1JoystickRough) or --resume CHECKPOINT"
     )
+
+
+def test_sigterm_writes_a_checkpoint_that_resumes(tmp_path):
+    """A preempted run (SIGTERM to the whole process group, as `timeout` and clusters send it) stops
+    after the iteration in flight, with its SubprocVecEnv workers still alive for a clean close."""
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    process = subprocess.Popen(
+        [sys.executable, str(REPO / "fast_td3.py"), "--env", "Pendulum-v1", "--total-steps", "10000000",
+         "--out", str(out), "--log-interval", "10", "--eval-interval", "0", *TINY],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )
+    deadline = time.monotonic() + 240
+    while not (out / "metrics.csv").exists() or len(read_rows(out / "metrics.csv")) < 2:
+        assert process.poll() is None and time.monotonic() < deadline, process.communicate()[1][-2000:]
+        time.sleep(0.5)
+    os.killpg(process.pid, signal.SIGTERM)
+    stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == 0, stderr[-2000:]
+    checkpoints = list((out / "checkpoints").glob("step_*.pt"))
+    assert len(checkpoints) == 1 and not (out / "checkpoints" / "final.pt").exists()
+    assert f"stopped by SIGTERM; continue with --resume {checkpoints[0]}" in stdout
+    stopped = torch.load(checkpoints[0], weights_only=False)["counters"]
+    assert stopped["env_steps"] == int(checkpoints[0].stem.removeprefix("step_"))
+    assert stopped["env_steps"] >= int(read_rows(out / "metrics.csv")[-1]["env_steps"])
+
+    fast_td3.main(["--resume", str(checkpoints[0]), "--total-steps", str(stopped["env_steps"] + 40)])
+    resumed = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
+    assert resumed["env_steps"] == stopped["env_steps"] + 40
+    assert resumed["wall_time_s"] > stopped["wall_time_s"]
+
+
+def test_max_wall_time_stops_with_a_final_evaluation(tmp_path):
+    out = tmp_path / "run"
+    row = fast_td3.main(["--env", "Pendulum-v1", "--total-steps", "10000000", "--out", str(out),
+                         "--max-wall-time-s", "4", "--log-interval", "0", "--eval-interval", "0", *TINY])
+    final = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
+    assert 4.0 <= final["wall_time_s"] < 30.0 and final["env_steps"] < 10_000_000
+    assert row["env_steps"] == final["env_steps"] and float(row["eval_return"]) < 0  # evaluated at the end
+    # the budget counts across resumes: a resume under the same budget has nothing left to do
+    fast_td3.main(["--resume", str(out / "checkpoints" / "final.pt")])
+    again = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
+    assert again["env_steps"] == final["env_steps"]

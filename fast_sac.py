@@ -40,6 +40,7 @@ import dataclasses
 import math
 import os
 import random
+import signal
 import sys
 import time
 import types
@@ -77,6 +78,9 @@ class Args:
     """parallel evaluation envs (a separate env instance; each runs one episode per evaluation)"""
     total_steps: int
     """environment steps to train for, summed over all envs (iterations = total_steps / num_envs)"""
+    max_wall_time_s: float
+    """also stop once training has taken this many seconds, summed over resumes (0: no limit);
+    the clock (wall_time_s in metrics.csv) leaves out evaluations and checkpoint writes"""
     device: Literal["auto", "cpu", "cuda"]
     """training device; auto picks cuda when available"""
     out: str | None = None
@@ -260,6 +264,7 @@ def validate(args: Args) -> None:
         (args.num_envs > 0, f"--num-envs must be positive, got {args.num_envs}"),
         (args.num_eval_envs > 0, f"--num-eval-envs must be positive, got {args.num_eval_envs}"),
         (args.total_steps >= args.num_envs, "--total-steps must cover at least one iteration (>= num_envs)"),
+        (args.max_wall_time_s >= 0, f"--max-wall-time-s must be >= 0 (0: no limit), got {args.max_wall_time_s}"),
         (args.buffer_size > 0, f"--buffer-size must be positive, got {args.buffer_size}"),
         (args.batch_size > 0, f"--batch-size must be positive, got {args.batch_size}"),
         (
@@ -941,7 +946,9 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
 
     progress = tqdm(total=total_iterations * args.num_envs, initial=counters["iteration"] * args.num_envs,
                     unit="step", unit_scale=True, dynamic_ncols=True, mininterval=1.0)
-    obs, critic_obs = envs.reset()
+    clock_start = time.perf_counter()
+    obs, critic_obs = envs.reset()  # the first reset (and its compile) counts as training time
+    counters["wall_time_s"] += time.perf_counter() - clock_start
     # Episode statistics accumulate on the device and are read only at logging time.
     episode_return_sum = torch.zeros((), device=device)
     episode_length_sum = torch.zeros((), device=device)
@@ -955,8 +962,18 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     def checkpoint_now(name: str) -> None:
         save_checkpoint(run_dir / "checkpoints" / name, agent, args, dict(counters))
 
-    while counters["iteration"] < total_iterations:
-        iteration_start = time.perf_counter()  # wall time counts everything: updates, evals, saves
+    # SIGTERM (a cluster's preemption, `timeout`) or Ctrl-C ends the iteration in flight, then the
+    # run writes a checkpoint to resume from and stops cleanly.
+    stop_signal: list[int] = []
+    previous_handlers = {sig: signal.signal(sig, lambda signum, frame: stop_signal.append(signum))
+                         for sig in (signal.SIGTERM, signal.SIGINT)}
+
+    def out_of_time() -> bool:
+        return bool(args.max_wall_time_s) and counters["wall_time_s"] >= args.max_wall_time_s
+
+    while counters["iteration"] < total_iterations and not out_of_time() and not stop_signal:
+        iteration_start = time.perf_counter()
+        eval_time = 0.0  # wall_time_s leaves evaluations out: their cost depends on eval_interval
         iteration = counters["iteration"]
         with torch.no_grad():
             if args.obs_normalization:
@@ -989,13 +1006,18 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
         progress.update(args.num_envs)
         interval_iterations += 1
 
-        done_training = iteration >= total_iterations
+        done_training = iteration >= total_iterations or (
+            bool(args.max_wall_time_s)
+            and counters["wall_time_s"] + time.perf_counter() - iteration_start >= args.max_wall_time_s
+        )
         if args.eval_interval and iteration % args.eval_interval == 0 or done_training:
             record = bool(args.render_interval) and (iteration % args.render_interval == 0 or done_training)
+            eval_start = time.perf_counter()
             eval_return, eval_length, frames = evaluate(agent, eval_envs, record)
             last_eval = (eval_return, eval_length)
             if frames:
                 write_video(run_dir / f"eval_{iteration * args.num_envs}.mp4", frames, fps=50)
+            eval_time = time.perf_counter() - eval_start
         if args.log_interval and iteration % args.log_interval == 0 or done_training or (
             args.eval_interval and iteration % args.eval_interval == 0
         ):
@@ -1004,8 +1026,8 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
             row = {
                 "env_steps": iteration * args.num_envs,
                 "iteration": iteration,
-                "wall_time_s": counters["wall_time_s"] + time.perf_counter() - iteration_start,
-                "env_steps_per_s": interval_iterations * args.num_envs / max(elapsed, 1e-9),
+                "wall_time_s": counters["wall_time_s"] + time.perf_counter() - iteration_start - eval_time,
+                "env_steps_per_s": interval_iterations * args.num_envs / max(elapsed - eval_time, 1e-9),
                 "train_return": episode_return_sum.item() / count if count else float("nan"),
                 "train_length": episode_length_sum.item() / count if count else float("nan"),
                 "eval_return": last_eval[0],
@@ -1020,10 +1042,18 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
             last_eval = (float("nan"), float("nan"))
             episode_return_sum.zero_(), episode_length_sum.zero_(), episode_count.zero_()
             interval_start, interval_iterations = time.perf_counter(), 0
+        counters["wall_time_s"] += time.perf_counter() - iteration_start - eval_time
         if args.save_interval and iteration % args.save_interval == 0 and not done_training:
             checkpoint_now(f"step_{iteration * args.num_envs}.pt")
-        counters["wall_time_s"] += time.perf_counter() - iteration_start
-    checkpoint_now("final.pt")
+    for sig, handler in previous_handlers.items():
+        signal.signal(sig, handler)
+    if stop_signal:
+        name = f"step_{counters['iteration'] * args.num_envs}.pt"
+        checkpoint_now(name)
+        print(f"stopped by {signal.Signals(stop_signal[0]).name}; continue with --resume "
+              f"{run_dir / 'checkpoints' / name}")
+    else:
+        checkpoint_now("final.pt")
     progress.close()
     logger.close()
     envs.close()

@@ -44,6 +44,7 @@ import dataclasses
 import math
 import os
 import random
+import signal
 import sys
 import time
 import typing
@@ -81,6 +82,9 @@ class Args:
     total_steps: int
     """environment steps to train for, summed over all envs
     (iterations = total_steps / (num_envs x num_steps_per_env))"""
+    max_wall_time_s: float
+    """also stop once training has taken this many seconds, summed over resumes (0: no limit);
+    the clock (wall_time_s in metrics.csv) leaves out evaluations and checkpoint writes"""
     device: Literal["auto", "cpu", "cuda"]
     """training device; auto picks cuda when available"""
     out: str | None = None
@@ -253,6 +257,7 @@ def validate(args: Args) -> None:
         (args.total_steps >= rollout,
          f"--total-steps {args.total_steps} must cover at least one rollout "
          f"(num_envs x num_steps_per_env = {rollout})"),
+        (args.max_wall_time_s >= 0, f"--max-wall-time-s must be >= 0 (0: no limit), got {args.max_wall_time_s}"),
         (args.num_epochs >= 1, f"--num-epochs must be at least 1, got {args.num_epochs}"),
         (1 <= args.num_minibatches <= rollout,
          f"--num-minibatches must be between 1 and the rollout's {rollout} transitions "
@@ -832,7 +837,9 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
 
     progress = tqdm(total=total_iterations * steps_per_iteration, initial=counters["iteration"] * steps_per_iteration,
                     unit="step", unit_scale=True, dynamic_ncols=True, mininterval=1.0)
-    obs, critic_obs = envs.reset()
+    clock_start = time.perf_counter()
+    obs, critic_obs = envs.reset()  # the first reset (and its compile) counts as training time
+    counters["wall_time_s"] += time.perf_counter() - clock_start
     # Episode statistics accumulate on the device and are read only at logging time.
     episode_return_sum = torch.zeros((), device=device)
     episode_length_sum = torch.zeros((), device=device)
@@ -847,8 +854,18 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     def checkpoint_now(name: str) -> None:
         save_checkpoint(run_dir / "checkpoints" / name, agent, args, dict(counters))
 
-    while counters["iteration"] < total_iterations:
-        iteration_start = time.perf_counter()  # wall time counts everything: rollout, updates, evals, saves
+    # SIGTERM (a cluster's preemption, `timeout`) or Ctrl-C ends the iteration in flight, then the
+    # run writes a checkpoint to resume from and stops cleanly.
+    stop_signal: list[int] = []
+    previous_handlers = {sig: signal.signal(sig, lambda signum, frame: stop_signal.append(signum))
+                         for sig in (signal.SIGTERM, signal.SIGINT)}
+
+    def out_of_time() -> bool:
+        return bool(args.max_wall_time_s) and counters["wall_time_s"] >= args.max_wall_time_s
+
+    while counters["iteration"] < total_iterations and not out_of_time() and not stop_signal:
+        iteration_start = time.perf_counter()
+        eval_time = 0.0  # wall_time_s leaves evaluations out: their cost depends on eval_interval
         iteration = counters["iteration"]
         if args.schedule == "linear":
             agent.set_learning_rate(iteration / total_iterations)
@@ -886,22 +903,27 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
         progress.update(steps_per_iteration)
         interval_iterations += 1
 
-        done_training = iteration >= total_iterations
+        done_training = iteration >= total_iterations or (
+            bool(args.max_wall_time_s)
+            and counters["wall_time_s"] + time.perf_counter() - iteration_start >= args.max_wall_time_s
+        )
         if args.eval_interval and iteration % args.eval_interval == 0 or done_training:
             record = bool(args.render_interval) and (iteration % args.render_interval == 0 or done_training)
+            eval_start = time.perf_counter()
             eval_return, eval_length, frames = evaluate(agent, policy, eval_envs, record)
             last_eval = (eval_return, eval_length)
             if frames:
                 write_video(run_dir / f"eval_{iteration * steps_per_iteration}.mp4", frames, fps=50)
+            eval_time = time.perf_counter() - eval_start
         if args.log_interval and iteration % args.log_interval == 0 or done_training or (
             args.eval_interval and iteration % args.eval_interval == 0
         ):
-            elapsed = time.perf_counter() - interval_start
+            elapsed = time.perf_counter() - interval_start - eval_time
             count = episode_count.item()
             row = {
                 "env_steps": iteration * steps_per_iteration,
                 "iteration": iteration,
-                "wall_time_s": counters["wall_time_s"] + time.perf_counter() - iteration_start,
+                "wall_time_s": counters["wall_time_s"] + time.perf_counter() - iteration_start - eval_time,
                 "env_steps_per_s": interval_iterations * steps_per_iteration / max(elapsed, 1e-9),
                 "iteration_s": elapsed / max(interval_iterations, 1),
                 "train_return": episode_return_sum.item() / count if count else float("nan"),
@@ -919,10 +941,18 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
             episode_return_sum.zero_(), episode_length_sum.zero_(), episode_count.zero_()
             metric_sums, metric_count = {}, 0
             interval_start, interval_iterations = time.perf_counter(), 0
+        counters["wall_time_s"] += time.perf_counter() - iteration_start - eval_time
         if args.save_interval and iteration % args.save_interval == 0 and not done_training:
             checkpoint_now(f"step_{iteration * steps_per_iteration}.pt")
-        counters["wall_time_s"] += time.perf_counter() - iteration_start
-    checkpoint_now("final.pt")
+    for sig, handler in previous_handlers.items():
+        signal.signal(sig, handler)
+    if stop_signal:
+        name = f"step_{counters['iteration'] * steps_per_iteration}.pt"
+        checkpoint_now(name)
+        print(f"stopped by {signal.Signals(stop_signal[0]).name}; continue with --resume "
+              f"{run_dir / 'checkpoints' / name}")
+    else:
+        checkpoint_now("final.pt")
     progress.close()
     logger.close()
     envs.close()

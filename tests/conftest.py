@@ -20,3 +20,37 @@ def one_torch_thread():
     import torch
 
     torch.set_num_threads(1)
+
+
+@pytest.fixture
+def preempt():
+    """Runs an algorithm script in its own process group until metrics.csv has two rows, then sends
+    SIGTERM to the whole group (as `timeout` and cluster schedulers do) and returns the script's
+    stdout once it has exited with status 0."""
+    import csv
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    def run(script, argv, out, timeout_s=240):
+        process = subprocess.Popen([sys.executable, str(script), *argv, "--out", str(out)],
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+        deadline = time.monotonic() + timeout_s
+
+        def rows():
+            with open(out / "metrics.csv") as f:
+                return list(csv.DictReader(f))
+
+        while not (out / "metrics.csv").exists() or len(rows()) < 2:
+            if process.poll() is not None or time.monotonic() > deadline:
+                process.kill()
+                pytest.fail(f"{script} ended or stalled before two metrics rows:\n{process.communicate()[1][-2000:]}")
+            time.sleep(0.5)
+        os.killpg(process.pid, signal.SIGTERM)
+        stdout, stderr = process.communicate(timeout=120)
+        assert process.returncode == 0, stderr[-2000:]
+        return stdout
+
+    return run

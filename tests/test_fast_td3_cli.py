@@ -147,26 +147,12 @@ def test_missing_env_says_what_to_pass(capsys):
     )
 
 
-def test_sigterm_writes_a_checkpoint_that_resumes(tmp_path):
-    """A preempted run (SIGTERM to the whole process group, as `timeout` and clusters send it) stops
-    after the iteration in flight, with its SubprocVecEnv workers still alive for a clean close."""
-    import os
-    import signal
-    import time
-
+def test_sigterm_writes_a_checkpoint_that_resumes(tmp_path, preempt):
+    """A preempted run stops after the iteration in flight, with its SubprocVecEnv workers still alive
+    for a clean close, and writes a checkpoint the run continues from."""
     out = tmp_path / "run"
-    process = subprocess.Popen(
-        [sys.executable, str(REPO / "fast_td3.py"), "--env", "Pendulum-v1", "--total-steps", "10000000",
-         "--out", str(out), "--log-interval", "10", "--eval-interval", "0", *TINY],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-    )
-    deadline = time.monotonic() + 240
-    while not (out / "metrics.csv").exists() or len(read_rows(out / "metrics.csv")) < 2:
-        assert process.poll() is None and time.monotonic() < deadline, process.communicate()[1][-2000:]
-        time.sleep(0.5)
-    os.killpg(process.pid, signal.SIGTERM)
-    stdout, stderr = process.communicate(timeout=120)
-    assert process.returncode == 0, stderr[-2000:]
+    stdout = preempt(REPO / "fast_td3.py", ["--env", "Pendulum-v1", "--total-steps", "10000000",
+                                            "--log-interval", "10", "--eval-interval", "0", *TINY], out)
     checkpoints = list((out / "checkpoints").glob("step_*.pt"))
     assert len(checkpoints) == 1 and not (out / "checkpoints" / "final.pt").exists()
     assert f"stopped by SIGTERM; continue with --resume {checkpoints[0]}" in stdout

@@ -689,15 +689,32 @@ class FastTD3(nn.Module):
 class MetricsLogger:
     """One row per log call to metrics.csv (columns fixed by the first row), TensorBoard, wandb."""
 
-    def __init__(self, run_dir: Path, args: Args):
+    def __init__(self, run_dir: Path, args: Args, resume_env_steps: int | None = None):
+        """A resumed run (``resume_env_steps``: its checkpoint's step) appends under the existing
+        header, after dropping the rows logged past the checkpoint: that training is done again."""
         self.csv_path = run_dir / "metrics.csv"
         self.columns: list[str] | None = None
-        if self.csv_path.exists():  # a resumed run appends under its existing header
-            with open(self.csv_path) as f:
-                self.columns = next(csv.reader(f), None)
+        if self.csv_path.exists():
+            with open(self.csv_path, newline="") as f:
+                reader = csv.reader(f)
+                self.columns = next(reader, None)
+                rows = list(reader)
+            if self.columns and "env_steps" in self.columns and resume_env_steps is not None:
+                column = self.columns.index("env_steps")
+                kept = [row for row in rows if int(float(row[column])) <= resume_env_steps]
+                if len(kept) < len(rows):
+                    partial = self.csv_path.with_suffix(".csv.tmp")
+                    with open(partial, "w", newline="") as f:
+                        csv.writer(f).writerows([self.columns, *kept])
+                    os.replace(partial, self.csv_path)
+                    print(f"metrics.csv: dropped {len(rows) - len(kept)} rows logged after env step "
+                          f"{resume_env_steps} (the checkpoint's); the resumed run logs them again")
         from torch.utils.tensorboard import SummaryWriter
 
-        self.tensorboard = SummaryWriter(str(run_dir))
+        # purge_step hides TensorBoard events past the checkpoint in the same way
+        self.tensorboard = SummaryWriter(
+            str(run_dir), purge_step=None if resume_env_steps is None else resume_env_steps + 1
+        )
         self.wandb = None
         if args.wandb_project:
             import wandb
@@ -764,9 +781,11 @@ def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
 
 
 @torch.no_grad()
-def evaluate(agent: FastTD3, eval_envs, record: bool) -> tuple[float, float, list[np.ndarray]]:
+def evaluate(agent: FastTD3, eval_envs, record: bool,
+             interrupt: list | None = None) -> tuple[float, float, list[np.ndarray]]:
     """Runs every eval env for one episode with the deterministic policy; returns the mean return,
-    the mean length and (if ``record``) the frames of eval env 0."""
+    the mean length and (if ``record``) the frames of eval env 0. A non-empty ``interrupt`` (a stop
+    signal arrived) ends it early, so that a preempted run checkpoints within its grace period."""
     obs, critic_obs = eval_envs.reset()
     finished = torch.zeros(eval_envs.num_envs, dtype=torch.bool, device=obs.device)
     returns = torch.zeros(eval_envs.num_envs, device=obs.device)
@@ -787,7 +806,7 @@ def evaluate(agent: FastTD3, eval_envs, record: bool) -> tuple[float, float, lis
         lengths = torch.where(newly_done, infos["episode_length"].float(), lengths)
         finished |= dones
         critic_obs = infos["critic_obs"]
-        if finished.all():
+        if finished.all() or interrupt:
             break
     # envs still running at the cap count with their return so far
     returns = torch.where(finished, returns, infos["episode_return"])
@@ -841,7 +860,7 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
     with open(run_dir / "config.yaml", "w") as f:
         yaml.safe_dump({k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(args).items()}, f)
-    logger = MetricsLogger(run_dir, args)
+    logger = MetricsLogger(run_dir, args, counters["env_steps"] if checkpoint is not None else None)
     print(f"{ALGORITHM}: {args.env} on {device}, {args.num_envs} envs, {args.total_steps} env steps -> {run_dir}")
 
     from tqdm import tqdm
@@ -922,7 +941,9 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
         if args.eval_interval and iteration % args.eval_interval == 0 or done_training:
             record = bool(args.render_interval) and (iteration % args.render_interval == 0 or done_training)
             eval_start = time.perf_counter()
-            eval_return, eval_length, frames = evaluate(agent, eval_envs, record)
+            eval_return, eval_length, frames = evaluate(agent, eval_envs, record, stop_signal)
+            if stop_signal:  # cut short: a partial evaluation is no evaluation
+                eval_return, eval_length, frames = float("nan"), float("nan"), []
             last_eval = (eval_return, eval_length)
             if frames:
                 write_video(run_dir / f"eval_{env_steps}.mp4", frames, fps=50)

@@ -1,0 +1,66 @@
+"""scripts/plot_curves.py: curves read off by linear interpolation, the image written, bad input named."""
+
+import csv
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+spec = importlib.util.spec_from_file_location("plot_curves", Path(__file__).resolve().parents[1] / "scripts" /
+                                              "plot_curves.py")
+plot_curves = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(plot_curves)
+
+
+def write_metrics(path, rows):
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, ["env_steps", "wall_time_s", "eval_return", "train_return"])
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+@pytest.fixture
+def files(tmp_path):
+    reference = tmp_path / "ref.json"
+    curve = {"time": [0.0, 100.0, 200.0], "env_step": [0.0, 1e6, 2e6], "return": [0.0, 10.0, 30.0],
+             "return_min": [0.0, 8.0, 25.0], "return_max": [0.0, 12.0, 35.0]}
+    reference.write_text(json.dumps({"Task": {"FastTD3": curve, "PPO": {**curve, "return": [0.0, 1.0, 2.0]}}}))
+    metrics = tmp_path / "metrics.csv"
+    write_metrics(metrics, [  # evaluations at 50 s and 150 s; the rows between have none
+        {"env_steps": 400000, "wall_time_s": 50.0, "eval_return": 4.0, "train_return": 1.0},
+        {"env_steps": 800000, "wall_time_s": 100.0, "eval_return": "nan", "train_return": 2.0},
+        {"env_steps": 1200000, "wall_time_s": 150.0, "eval_return": 20.0, "train_return": 3.0},
+    ])
+    return reference, metrics
+
+
+def test_curves_are_read_off_by_linear_interpolation_and_plotted(files, tmp_path, capsys):
+    reference, metrics = files
+    out = tmp_path / "plot.png"
+    readings = plot_curves.main(["--reference", str(reference), "--task", "Task", "--run", f"ours={metrics}",
+                                 "--at", "75", "150", "250", "--out", str(out)])
+    assert readings["report: FastTD3"][:2] == [7.5, 20.0] and math.isnan(readings["report: FastTD3"][2])
+    assert readings["report: PPO"][:2] == [0.75, 1.5]
+    assert readings["ours"][:2] == [8.0, 20.0] and math.isnan(readings["ours"][2])  # 4 + 16 x 25 / 100
+    assert "ours: nearest evaluation to 75 is 4.00 at 50 s, 400,000 env steps" in capsys.readouterr().out
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    readings = plot_curves.main(["--reference", str(reference), "--task", "Task", "--run", f"ours={metrics}",
+                                 "--x", "steps", "--at", "1e6"])
+    assert readings["report: FastTD3"] == [10.0] and readings["ours"] == [16.0]  # 4 + 16 x 0.6 / 0.8
+
+
+def test_a_single_algorithm_file_and_bad_input_are_named(files, tmp_path):
+    reference, metrics = files
+    single = tmp_path / "single.json"
+    single.write_text(json.dumps({"h1hand_walk": json.loads(reference.read_text())["Task"]["FastTD3"]}))
+    assert plot_curves.main(["--reference", str(single), "--task", "h1hand_walk", "--at", "50"]) == {
+        "report: FastTD3": [5.0]}
+    with pytest.raises(SystemExit, match=r"has no task 'Tsk'; it has Task"):
+        plot_curves.main(["--reference", str(reference), "--task", "Tsk"])
+    empty = tmp_path / "empty.csv"
+    write_metrics(empty, [{"env_steps": 10, "wall_time_s": 1.0, "eval_return": "nan", "train_return": 0.0}])
+    with pytest.raises(SystemExit, match="has no evaluation rows"):
+        plot_curves.main(["--reference", str(reference), "--task", "Task", "--run", f"x={empty}"])

@@ -430,8 +430,12 @@ class EnsembleLinear(nn.Module):
         self.bias = nn.Parameter(torch.empty(num_members, 1, out_features).uniform_(-bound, bound))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # x: [batch, in] (shared by all members) or [members, batch, in] -> [members, batch, out]
-        return torch.matmul(x, self.weight) + self.bias
+        # x: [batch, in] (shared by all members) or [members, batch, in] -> [members, batch, out].
+        # A shared input is broadcast explicitly: given a 2-D input that needs gradients (the actor
+        # update's actions), matmul folds the members into one transposed mm and copies its output.
+        if x.dim() == 2:
+            x = x.expand(self.weight.shape[0], *x.shape)
+        return torch.baddbmm(self.bias, x, self.weight)
 
 
 class DistributionalTwinCritic(nn.Module):

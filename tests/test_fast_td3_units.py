@@ -261,3 +261,17 @@ def test_compiled_updates_match_eager_ones():
     # (lr 3e-4), so the weights agree to 1e-5 rather than bit for bit
     for p, q in zip(eager.parameters(), compiled.parameters()):
         torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_ensemble_linear_is_independent_linear_layers(shared):
+    torch.manual_seed(0)
+    layer = fast_td3.EnsembleLinear(3, 5, 4)
+    x = torch.randn(7, 5, requires_grad=True) if shared else torch.randn(3, 7, 5, requires_grad=True)
+    out = layer(x)
+    members = [x if shared else x[m] for m in range(3)]
+    reference = torch.stack([members[m] @ layer.weight[m] + layer.bias[m, 0] for m in range(3)])
+    torch.testing.assert_close(out, reference)
+    (grad_out,) = torch.autograd.grad(out.square().sum(), x)
+    (grad_ref,) = torch.autograd.grad(reference.square().sum(), x)
+    torch.testing.assert_close(grad_out, grad_ref)

@@ -1,0 +1,102 @@
+"""Train several algorithms on one task under the same wall-clock budget, resumably, then plot them
+next to the FastTD3 report's curves.
+
+    python scripts/reproduce.py --env T1JoystickFlat --budget-s 1200 --out runs/t1_repro \\
+        --scripts fast_td3 ppo_baseline --reference paper_curves/playground_result.json
+
+Each script runs in ``OUT/<script>`` with ``--max-wall-time-s BUDGET`` (its ``wall_time_s`` clock:
+compiles count, evaluations do not), one after the other. Run the same command again after an
+interruption: a script whose run has ``checkpoints/final.pt`` is done and skipped, one with a
+``step_*.pt`` checkpoint resumes from its newest, the rest start. SIGTERM or Ctrl-C is passed on to
+the running script, which writes a checkpoint and stops; so is the script's exit status. Flags after
+``--`` go to every script that starts (they must be flags all of them know, for example
+``--seed 2``). With ``--reference``, writes ``OUT/curves.png`` and prints every curve read off at
+the ``--at`` times (see scripts/plot_curves.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SCRIPTS = ("fast_td3", "fast_sac", "ppo_baseline")
+LABELS = {"fast_td3": "FastTD3", "fast_sac": "FastSAC", "ppo_baseline": "PPO"}
+
+
+def command_for(script: str, run_dir: Path, env: str, budget_s: float, extra: list[str]) -> list[str] | None:
+    """The command that continues ``script``'s run in ``run_dir``; None when it is finished."""
+    checkpoints = run_dir / "checkpoints"
+    if (checkpoints / "final.pt").exists():
+        return None
+    partial = sorted(checkpoints.glob("step_*.pt"), key=lambda p: int(p.stem.removeprefix("step_")))
+    base = [sys.executable, str(REPO / f"{script}.py")]
+    if partial:
+        return [*base, "--resume", str(partial[-1])]
+    return [*base, "--env", env, "--out", str(run_dir), "--max-wall-time-s", str(budget_s), *extra]
+
+
+def run(command: list[str]) -> int:
+    """Runs ``command``, passing SIGTERM and SIGINT on to it; returns its exit status."""
+    process = subprocess.Popen(command)
+    received: list[int] = []
+
+    def forward(signum, frame):
+        received.append(signum)
+        process.send_signal(signum)
+
+    previous = {sig: signal.signal(sig, forward) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        status = process.wait()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 128 + received[0] if received and status == 0 else status
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []
+    argv = argv[:argv.index("--")] if "--" in argv else argv
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", required=True)
+    parser.add_argument("--budget-s", type=float, required=True, help="wall_time_s budget of every script")
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--scripts", nargs="+", choices=SCRIPTS, default=["fast_td3", "ppo_baseline"])
+    parser.add_argument("--reference", type=Path, default=None, help="one of the report's paper_curves/*.json")
+    parser.add_argument("--task", default=None, help="the task's name in --reference (default: --env's canonical name)")
+    parser.add_argument("--at", type=float, nargs="*", default=None, help="times to read the curves off at")
+    args = parser.parse_args(argv)
+    if args.budget_s <= 0:
+        parser.error(f"--budget-s must be positive, got {args.budget_s:g}")
+
+    for script in args.scripts:
+        command = command_for(script, args.out / script, args.env, args.budget_s, extra)
+        if command is None:
+            print(f"reproduce: {script} is done ({args.out / script / 'checkpoints' / 'final.pt'})")
+            continue
+        print(f"reproduce: {' '.join(command[1:])}", flush=True)
+        status = run(command)
+        if status != 0:
+            print(f"reproduce: {script} stopped (exit status {status}); run the same command again to continue")
+            return status
+
+    if args.reference is not None:
+        from envs import resolve_env
+
+        spec = importlib.util.spec_from_file_location("plot_curves", REPO / "scripts" / "plot_curves.py")
+        plot_curves = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(plot_curves)
+        runs = [f"{LABELS[s]} (here)={args.out / s / 'metrics.csv'}" for s in args.scripts]
+        at = args.at if args.at is not None else [args.budget_s / 2, args.budget_s]
+        plot_curves.main(["--reference", str(args.reference), "--task", args.task or resolve_env(args.env)[0],
+                          *[f"--run={r}" for r in runs], "--at", *map(str, at), "--out", str(args.out / "curves.png")])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,72 @@
+"""scripts/reproduce.py: every script under one wall-clock budget, done runs skipped, partial runs
+resumed from their newest checkpoint, SIGTERM passed on to the running script."""
+
+import csv
+import importlib.util
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "reproduce.py"
+spec = importlib.util.spec_from_file_location("reproduce", SCRIPT)
+reproduce = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(reproduce)
+
+COMMON = ["--device", "cpu", "--num-envs", "2", "--num-eval-envs", "1", "--actor-hidden-dims", "16",
+          "--critic-hidden-dims", "16", "--log-interval", "1", "--eval-interval", "0"]
+
+
+def test_every_script_runs_to_the_budget_then_is_skipped_and_plotted(tmp_path, capsys):
+    reference = tmp_path / "ref.json"
+    reference.write_text(json.dumps({"Pendulum-v1": {"FastTD3": {"time": [0, 10], "env_step": [0, 1e4],
+                                                                 "return": [-1500.0, -200.0]}}}))
+    out = tmp_path / "repro"
+    argv = ["--env", "Pendulum-v1", "--budget-s", "3", "--out", str(out), "--scripts", "fast_td3", "ppo_baseline",
+            "--reference", str(reference), "--at", "1", "--", *COMMON]
+    assert reproduce.main(argv) == 0
+    for script in ("fast_td3", "ppo_baseline"):
+        with open(out / script / "metrics.csv") as f:
+            rows = list(csv.DictReader(f))
+        assert 3.0 <= float(rows[-1]["wall_time_s"]) < 30.0  # stopped by the budget ...
+        assert float(rows[-1]["eval_return"]) < 0  # ... with its final evaluation
+        assert (out / script / "checkpoints" / "final.pt").exists()
+    assert (out / "curves.png").read_bytes()[:4] == b"\x89PNG"
+    assert "report: FastTD3" in capsys.readouterr().out
+
+    assert reproduce.main(argv) == 0  # nothing left to do
+    printed = capsys.readouterr().out
+    assert f"reproduce: fast_td3 is done ({out / 'fast_td3' / 'checkpoints' / 'final.pt'})" in printed
+    assert "reproduce: ppo_baseline is done" in printed
+
+
+def test_a_partial_run_resumes_from_its_newest_checkpoint(tmp_path):
+    checkpoints = tmp_path / "fast_td3" / "checkpoints"
+    checkpoints.mkdir(parents=True)
+    for steps in (9, 10, 2):
+        (checkpoints / f"step_{steps}.pt").touch()
+    command = reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, ["--seed", "2"])
+    assert command[1:] == [str(SCRIPT.parents[1] / "fast_td3.py"), "--resume", str(checkpoints / "step_10.pt")]
+    fresh = reproduce.command_for("fast_sac", tmp_path / "fast_sac", "Pendulum-v1", 60, ["--seed", "2"])
+    assert fresh[2:] == ["--env", "Pendulum-v1", "--out", str(tmp_path / "fast_sac"), "--max-wall-time-s", "60",
+                         "--seed", "2"]
+
+
+def test_sigterm_reaches_the_running_script_and_stops_the_rest(tmp_path):
+    out = tmp_path / "repro"
+    process = subprocess.Popen(
+        [sys.executable, str(SCRIPT), "--env", "Pendulum-v1", "--budget-s", "600", "--out", str(out), "--scripts",
+         "fast_td3", "ppo_baseline", "--", *COMMON], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    metrics = out / "fast_td3" / "metrics.csv"
+    deadline = time.monotonic() + 240
+    while not metrics.exists() or len(metrics.read_text().splitlines()) < 3:
+        assert process.poll() is None and time.monotonic() < deadline, process.communicate()[1][-2000:]
+        time.sleep(0.5)
+    process.send_signal(signal.SIGTERM)  # to reproduce.py alone, as `timeout` does
+    stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == 128 + signal.SIGTERM, stderr[-2000:]
+    assert len(list((out / "fast_td3" / "checkpoints").glob("step_*.pt"))) == 1
+    assert "reproduce: fast_td3 stopped (exit status 143); run the same command again to continue" in stdout
+    assert not (out / "ppo_baseline").exists()

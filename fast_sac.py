@@ -68,8 +68,8 @@ class Args:
 
     # --- run ---
     env: str
-    """task: a MuJoCo Playground name (aliases like T1JoystickRough work), an HBLike-*/h1-*/h1hand-*
-    HumanoidBench id, or any gymnasium id"""
+    """task: a MuJoCo Playground name (aliases like T1JoystickRough work), an HBLike-* or
+    HumanoidBench id (h1hand-walk-v0, g1-walk-v0, ...), or any gymnasium id"""
     seed: int
     """seed of torch, numpy, python and the envs"""
     num_envs: int

@@ -1,7 +1,7 @@
 # Hyperparameters for fast_td3.py, fast_sac.py and ppo_baseline.py: the single source of defaults.
 #
 # Layers, later wins:  defaults  ->  suites.<suite>  ->  tasks.<task>  ->  command line.
-# The suite of a task is "playground", "humanoidbench" (HBLike-*, h1-*, h1hand-*) or "gymnasium".
+# The suite of a task is "playground", "humanoidbench" (HBLike-*, h1hand-*-v0 and the other HumanoidBench ids) or "gymnasium".
 # Inside any layer, a mapping under a script's name (fast_td3, fast_sac, ppo) applies to that
 # script only; plain keys apply to every script that has a field of that name.
 # Each key is documented in the Args dataclass of the script that reads it (`--help` shows it).

@@ -6,8 +6,8 @@ maps a user-facing name (or alias) to ``(canonical_name, suite)``; ``suite`` sel
 
 - ``playground``: MuJoCo Playground (MJX on JAX), :mod:`envs.playground`
 - ``humanoidbench``: the in-environment HumanoidBench-like suite (``HBLike-*`` gymnasium ids,
-  :mod:`envs.hblike`) and the real ``humanoid_bench`` package (``h1-*-v0``, ``h1hand-*-v0``,
-  :mod:`envs.humanoidbench`), both stepped on CPU MuJoCo in SubprocVecEnv
+  :mod:`envs.hblike`) and the real ``humanoid_bench`` package (``h1-*-v0``, ``h1hand-*-v0``, the
+  other robot variants, :mod:`envs.humanoidbench`), both stepped on CPU MuJoCo in SubprocVecEnv
 - ``gymnasium``: any other gymnasium id, :mod:`envs.gym_vec`
 
 Suite-specific options (domain randomisation, push perturbations, ...) are keyword arguments of
@@ -56,8 +56,8 @@ def resolve_env(name: str) -> tuple[str, str]:
     matches = difflib.get_close_matches(name, known, n=5, cutoff=0.6)
     hint = f" Did you mean: {', '.join(matches)}?" if matches else ""
     raise EnvError(
-        f"unknown env {name!r}.{hint} Pass a MuJoCo Playground task, an HBLike-*/h1-*/h1hand-* "
-        "HumanoidBench task, or any registered gymnasium id."
+        f"unknown env {name!r}.{hint} Pass a MuJoCo Playground task, an HBLike-* or HumanoidBench "
+        "(h1hand-walk-v0, ...) task, or any registered gymnasium id."
     )
 
 

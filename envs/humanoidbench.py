@@ -1,4 +1,4 @@
-"""The real HumanoidBench: ``h1-*-v0`` and ``h1hand-*-v0`` ids of the ``humanoid_bench`` package.
+"""The real HumanoidBench: ``<robot>-<task>-v0`` ids (h1, h1hand, h1strong, g1, ...) of ``humanoid_bench``.
 
 ``import humanoid_bench`` registers those ids with gymnasium, after which :func:`envs.make_env`
 steps them through :class:`envs.gym_vec.GymVecEnv` like any gymnasium id. The package is imported
@@ -19,11 +19,13 @@ import re
 PACKAGE = "humanoid_bench"
 INSTALL_COMMAND = "pip install git+https://github.com/carlosferrazza/humanoid-bench"
 
-_ID = re.compile(r"^h1(hand)?-[a-z_]+-v\d+$")
+# HumanoidBench registers <robot>-<task>-v0 for each of its robot variants
+_ID = re.compile(r"^(h1|h1hand|h1simplehand|h1strong|h1touch|g1)-[a-z_]+-v\d+$")
 
 
 def is_humanoidbench_id(name: str) -> bool:
-    """Whether ``name`` has the shape of a HumanoidBench id (``h1-walk-v0``, ``h1hand-push-v0``).
+    """Whether ``name`` has the shape of a HumanoidBench id (``h1-walk-v0``, ``h1hand-push-v0``,
+    ``h1strong-highbar_hard-v0``, ``g1-walk-v0``).
     Cheap: never imports the package."""
     return bool(_ID.match(name))
 
@@ -51,7 +53,7 @@ def ensure_installed(name: str) -> None:
     from envs import EnvError
 
     try:
-        import humanoid_bench  # noqa: F401  (registers the h1-*/h1hand-* ids)
+        import humanoid_bench  # noqa: F401  (registers its ids)
     except ModuleNotFoundError as error:
         if error.name != PACKAGE:
             raise EnvError(

@@ -66,9 +66,10 @@ def fake_humanoid_bench(tmp_path, monkeypatch):
 
 
 def test_humanoidbench_ids():
-    for name in ["h1-walk-v0", "h1hand-push-v0", "h1hand-bookshelf_simple-v0", FAKE_ID]:
+    for name in ["h1-walk-v0", "h1hand-push-v0", "h1hand-bookshelf_simple-v0", "h1strong-highbar_hard-v0",
+                 "h1touch-cube-v0", "g1-walk-v0", FAKE_ID]:
         assert humanoidbench.is_humanoidbench_id(name), name
-    for name in ["HBLike-H1Walk-v0", "Pendulum-v1", "h1-walk", "g1-walk-v0", "H1-walk-v0"]:
+    for name in ["HBLike-H1Walk-v0", "Pendulum-v1", "h1-walk", "g2-walk-v0", "H1-walk-v0", "h1hands-walk-v0"]:
         assert not humanoidbench.is_humanoidbench_id(name), name
     assert envs.resolve_env("h1hand-walk-v0") == ("h1hand-walk-v0", "humanoidbench")
 

@@ -240,9 +240,11 @@ def test_cdq_target_uses_the_critic_with_the_smaller_value(monkeypatch):
     torch.testing.assert_close(captured["probs"][:, 2], torch.full((8,), 0.5), atol=1e-4, rtol=0)
 
 
-def test_compiled_updates_match_eager_ones():
+def test_compiled_updates_match_eager_ones(monkeypatch):
     """The speed switch changes speed only: torch.compile'd updates (inductor, on CPU here) give the
     eager losses and gradient norms, step after step (the parameters stay in lockstep too)."""
+    # inductor draws its own random numbers unless told to call torch's, as eager code does
+    monkeypatch.setattr(torch._inductor.config, "fallback_random", True)
     args = small_args()
     torch.manual_seed(0)
     eager = fast_td3.FastTD3(args, 3, 3, 1, "cpu")

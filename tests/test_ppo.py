@@ -425,3 +425,28 @@ def test_max_wall_time_stops_with_a_final_evaluation(tmp_path):
     ppo_baseline.main(["--resume", str(out / "checkpoints" / "final.pt")])
     again = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
     assert again["iteration"] == final["iteration"]
+
+
+def test_compiled_update_matches_the_eager_one():
+    """torch.compile'd PPO updates (inductor on CPU) give the eager losses, KL and adapted learning
+    rate: the adaptive schedule's rule must be tensor arithmetic, not a Python branch on the KL."""
+    torch.manual_seed(0)
+    eager = make_agent(schedule="adaptive", learning_rate=1e-3)
+    torch.manual_seed(0)
+    compiled = make_agent(schedule="adaptive", learning_rate=1e-3)
+    update = torch.compile(compiled.update)
+    g = torch.Generator().manual_seed(1)
+    obs, critic_obs = torch.randn(64, 3, generator=g), torch.randn(64, 5, generator=g)
+    means = torch.randn(64, 2, generator=g)
+    actions = means + torch.randn(64, 2, generator=g)
+    log_std = eager.actor.log_std.detach().clone()
+    for shift in (0.0, 3.0, 0.0):  # ratio 1, then a far policy (lr down), then back
+        batch = {"obs": obs, "critic_obs": critic_obs, "actions": actions, "means": means + shift,
+                 "log_probs": gaussian_log_prob(actions, means + shift, log_std),
+                 "values": torch.randn(64, generator=g), "advantages": torch.randn(64, generator=g),
+                 "returns": torch.randn(64, generator=g), "old_log_std": log_std}
+        expected, got = eager.update(batch), update(batch)
+        for key, value in expected.items():
+            torch.testing.assert_close(got[key], value, rtol=1e-5, atol=1e-5, msg=key)
+        torch.testing.assert_close(compiled.lr, eager.lr)
+    assert eager.lr.item() != pytest.approx(1e-3)  # the schedule did act

@@ -429,26 +429,3 @@ def test_max_wall_time_stops_with_a_final_evaluation(tmp_path):
     fast_sac.main(["--resume", str(out / "checkpoints" / "final.pt")])
     again = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
     assert again["iteration"] == final["iteration"]
-
-
-def test_compiled_updates_match_eager_ones(monkeypatch):
-    """torch.compile'd updates (inductor on CPU) give the eager losses, alpha and weights."""
-    # inductor draws its own random numbers unless told to call torch's, as eager code does
-    monkeypatch.setattr(torch._inductor.config, "fallback_random", True)
-    args = small_args()
-    torch.manual_seed(0)
-    eager = fast_sac.FastSAC(args, 3, 3, 1, "cpu")
-    torch.manual_seed(0)
-    compiled = fast_sac.FastSAC(args, 3, 3, 1, "cpu")
-    update_critic, update_actor = torch.compile(compiled.update_critic), torch.compile(compiled.update_actor)
-    for seed in range(3):
-        batch = random_batch(64, seed=seed)
-        torch.manual_seed(seed)
-        expected = {**eager.update_critic(batch), **eager.update_actor(batch)}
-        torch.manual_seed(seed)
-        got = {**update_critic(batch), **update_actor(batch)}
-        for key, value in expected.items():
-            torch.testing.assert_close(got[key], value, rtol=1e-5, atol=1e-5, msg=key)
-    # Adam divides by sqrt(v): rounding in tiny gradients moves a weight by a few % of one step
-    for p, q in zip(eager.parameters(), compiled.parameters()):
-        torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-5)

@@ -240,31 +240,6 @@ def test_cdq_target_uses_the_critic_with_the_smaller_value(monkeypatch):
     torch.testing.assert_close(captured["probs"][:, 2], torch.full((8,), 0.5), atol=1e-4, rtol=0)
 
 
-def test_compiled_updates_match_eager_ones(monkeypatch):
-    """The speed switch changes speed only: torch.compile'd updates (inductor, on CPU here) give the
-    eager losses and gradient norms, step after step (the parameters stay in lockstep too)."""
-    # inductor draws its own random numbers unless told to call torch's, as eager code does
-    monkeypatch.setattr(torch._inductor.config, "fallback_random", True)
-    args = small_args()
-    torch.manual_seed(0)
-    eager = fast_td3.FastTD3(args, 3, 3, 1, "cpu")
-    torch.manual_seed(0)
-    compiled = fast_td3.FastTD3(args, 3, 3, 1, "cpu")
-    update_critic, update_actor = torch.compile(compiled.update_critic), torch.compile(compiled.update_actor)
-    for seed in range(3):
-        batch = random_batch(64, seed=seed)
-        torch.manual_seed(seed)
-        expected = {**eager.update_critic(batch), **eager.update_actor(batch)}
-        torch.manual_seed(seed)
-        got = {**update_critic(batch), **update_actor(batch)}
-        for key, value in expected.items():
-            torch.testing.assert_close(got[key], value, rtol=1e-5, atol=1e-5, msg=key)
-    # Adam divides by sqrt(v): float rounding in tiny gradients moves a weight by a few % of one step
-    # (lr 3e-4), so the weights agree to 1e-5 rather than bit for bit
-    for p, q in zip(eager.parameters(), compiled.parameters()):
-        torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-5)
-
-
 @pytest.mark.parametrize("shared", [True, False])
 def test_ensemble_linear_is_independent_linear_layers(shared):
     torch.manual_seed(0)

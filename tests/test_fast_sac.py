@@ -399,33 +399,3 @@ def test_unknown_env_and_missing_env(tmp_path, capsys):
     assert run_bad([], capsys) == (
         "fast_sac.py: error: pass --env NAME (for example --env T1JoystickRough) or --resume CHECKPOINT"
     )
-
-
-def test_sigterm_writes_a_checkpoint_that_resumes(tmp_path, preempt):
-    out = tmp_path / "run"
-    stdout = preempt(REPO / "fast_sac.py", ["--env", "Pendulum-v1", "--total-steps", "10000000", "--log-interval",
-                                            "10", "--eval-interval", "0", "--learning-starts", "20", *TINY], out)
-    checkpoints = list((out / "checkpoints").glob("step_*.pt"))
-    assert len(checkpoints) == 1 and not (out / "checkpoints" / "final.pt").exists()
-    assert f"stopped by SIGTERM; continue with --resume {checkpoints[0]}" in stdout
-    stopped = torch.load(checkpoints[0], weights_only=False)["counters"]
-    assert 2 * stopped["iteration"] == int(checkpoints[0].stem.removeprefix("step_"))  # 2 envs
-    assert 2 * stopped["iteration"] >= int(read_rows(out / "metrics.csv")[-1]["env_steps"])
-
-    fast_sac.main(["--resume", str(checkpoints[0]), "--total-steps", str(2 * stopped["iteration"] + 40)])
-    resumed = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
-    assert resumed["iteration"] == stopped["iteration"] + 20
-    assert resumed["wall_time_s"] > stopped["wall_time_s"]
-
-
-def test_max_wall_time_stops_with_a_final_evaluation(tmp_path):
-    out = tmp_path / "run"
-    row = fast_sac.main(["--env", "Pendulum-v1", "--total-steps", "10000000", "--out", str(out),
-                         "--max-wall-time-s", "4", "--log-interval", "0", "--eval-interval", "0", *TINY])
-    final = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
-    assert 4.0 <= final["wall_time_s"] < 30.0 and final["iteration"] < 5_000_000
-    assert row["env_steps"] == 2 * final["iteration"] and float(row["eval_return"]) < 0  # evaluated at the end
-    # the budget counts across resumes: a resume under the same budget has nothing left to do
-    fast_sac.main(["--resume", str(out / "checkpoints" / "final.pt")])
-    again = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
-    assert again["iteration"] == final["iteration"]

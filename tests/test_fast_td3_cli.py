@@ -145,35 +145,3 @@ def test_missing_env_says_what_to_pass(capsys):
     assert run_bad([], capsys) == (
         "fast_td3.py: error: pass --env NAME (for example --env T1JoystickRough) or --resume CHECKPOINT"
     )
-
-
-def test_sigterm_writes_a_checkpoint_that_resumes(tmp_path, preempt):
-    """A preempted run stops after the iteration in flight, with its SubprocVecEnv workers still alive
-    for a clean close, and writes a checkpoint the run continues from."""
-    out = tmp_path / "run"
-    stdout = preempt(REPO / "fast_td3.py", ["--env", "Pendulum-v1", "--total-steps", "10000000",
-                                            "--log-interval", "10", "--eval-interval", "0", *TINY], out)
-    checkpoints = list((out / "checkpoints").glob("step_*.pt"))
-    assert len(checkpoints) == 1 and not (out / "checkpoints" / "final.pt").exists()
-    assert f"stopped by SIGTERM; continue with --resume {checkpoints[0]}" in stdout
-    stopped = torch.load(checkpoints[0], weights_only=False)["counters"]
-    assert stopped["env_steps"] == int(checkpoints[0].stem.removeprefix("step_"))
-    assert stopped["env_steps"] >= int(read_rows(out / "metrics.csv")[-1]["env_steps"])
-
-    fast_td3.main(["--resume", str(checkpoints[0]), "--total-steps", str(stopped["env_steps"] + 40)])
-    resumed = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
-    assert resumed["env_steps"] == stopped["env_steps"] + 40
-    assert resumed["wall_time_s"] > stopped["wall_time_s"]
-
-
-def test_max_wall_time_stops_with_a_final_evaluation(tmp_path):
-    out = tmp_path / "run"
-    row = fast_td3.main(["--env", "Pendulum-v1", "--total-steps", "10000000", "--out", str(out),
-                         "--max-wall-time-s", "4", "--log-interval", "0", "--eval-interval", "0", *TINY])
-    final = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
-    assert 4.0 <= final["wall_time_s"] < 30.0 and final["env_steps"] < 10_000_000
-    assert row["env_steps"] == final["env_steps"] and float(row["eval_return"]) < 0  # evaluated at the end
-    # the budget counts across resumes: a resume under the same budget has nothing left to do
-    fast_td3.main(["--resume", str(out / "checkpoints" / "final.pt")])
-    again = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
-    assert again["env_steps"] == final["env_steps"]

@@ -397,36 +397,6 @@ def test_env_that_cannot_be_built_stops_before_anything_is_written(tmp_path, cap
     assert not out.exists()
 
 
-def test_sigterm_writes_a_checkpoint_that_resumes(tmp_path, preempt):
-    out = tmp_path / "run"
-    stdout = preempt(REPO / "ppo_baseline.py", ["--env", "Pendulum-v1", "--total-steps", "10000000",
-                                                "--log-interval", "1", "--eval-interval", "0", *TINY], out)
-    checkpoints = list((out / "checkpoints").glob("step_*.pt"))
-    assert len(checkpoints) == 1 and not (out / "checkpoints" / "final.pt").exists()
-    assert f"stopped by SIGTERM; continue with --resume {checkpoints[0]}" in stdout
-    stopped = torch.load(checkpoints[0], weights_only=False)["counters"]
-    assert 32 * stopped["iteration"] == int(checkpoints[0].stem.removeprefix("step_"))  # 2 envs x 16 steps
-    assert 32 * stopped["iteration"] >= int(read_rows(out / "metrics.csv")[-1]["env_steps"])
-
-    ppo_baseline.main(["--resume", str(checkpoints[0]), "--total-steps", str(32 * stopped["iteration"] + 64)])
-    resumed = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
-    assert resumed["iteration"] == stopped["iteration"] + 2
-    assert resumed["wall_time_s"] > stopped["wall_time_s"]
-
-
-def test_max_wall_time_stops_with_a_final_evaluation(tmp_path):
-    out = tmp_path / "run"
-    row = ppo_baseline.main(["--env", "Pendulum-v1", "--total-steps", "10000000", "--out", str(out),
-                             "--max-wall-time-s", "4", "--log-interval", "0", "--eval-interval", "0", *TINY])
-    final = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
-    assert 4.0 <= final["wall_time_s"] < 30.0 and final["iteration"] < 10_000_000 // 32
-    assert row["env_steps"] == 32 * final["iteration"] and float(row["eval_return"]) < 0  # evaluated at the end
-    # the budget counts across resumes: a resume under the same budget has nothing left to do
-    ppo_baseline.main(["--resume", str(out / "checkpoints" / "final.pt")])
-    again = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
-    assert again["iteration"] == final["iteration"]
-
-
 def test_compiled_update_matches_the_eager_one():
     """torch.compile'd PPO updates (inductor on CPU) give the eager losses, KL and adapted learning
     rate: the adaptive schedule's rule must be tensor arithmetic, not a Python branch on the KL."""

@@ -1,16 +1,21 @@
-"""What all three scripts share about stopping and resuming: a resume from an earlier checkpoint
-drops the metrics rows (and TensorBoard events) past it, and a stop signal cuts an evaluation short
-so that a preempted run checkpoints within its grace period."""
+"""What all three scripts share about stopping and resuming: SIGTERM writes a checkpoint to resume
+from, --max-wall-time-s stops with a final evaluation and holds across resumes, a resume from an
+earlier checkpoint drops the metrics rows (and TensorBoard events) past it, and a stop signal cuts
+an evaluation short so that a preempted run checkpoints within its grace period."""
 
 import csv
+from pathlib import Path
 
 import pytest
+import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import fast_sac
 import fast_td3
 import ppo_baseline
 from envs import make_env
+
+REPO = Path(__file__).resolve().parents[1]
 
 NETS = ["--device", "cpu", "--actor-hidden-dims", "16", "--critic-hidden-dims", "16"]
 OFF_POLICY = [*NETS, "--num-envs", "2", "--num-eval-envs", "1", "--batch-size", "32", "--num-atoms", "11",
@@ -62,3 +67,38 @@ def test_a_stop_signal_cuts_an_evaluation_short(monkeypatch, module, tiny, per_i
     module.evaluate(agent, *policy, envs, False, [15])  # SIGTERM has arrived
     assert len(steps) == 1
     envs.close()
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_sigterm_writes_a_checkpoint_that_resumes(tmp_path, preempt, module, tiny, per_iteration):
+    """SIGTERM to the whole process group (as `timeout` and clusters send it): the run stops after
+    the iteration in flight, with its SubprocVecEnv workers still alive for a clean close."""
+    out = tmp_path / "run"
+    stdout = preempt(REPO / f"{module.__name__}.py", ["--env", "Pendulum-v1", "--total-steps", "10000000",
+                                                      "--log-interval", "2", "--eval-interval", "0", *tiny], out)
+    checkpoints = list((out / "checkpoints").glob("step_*.pt"))
+    assert len(checkpoints) == 1 and not (out / "checkpoints" / "final.pt").exists()
+    assert f"stopped by SIGTERM; continue with --resume {checkpoints[0]}" in stdout
+    stopped = torch.load(checkpoints[0], weights_only=False)["counters"]
+    assert per_iteration * stopped["iteration"] == int(checkpoints[0].stem.removeprefix("step_"))
+    assert per_iteration * stopped["iteration"] >= env_steps_column(out / "metrics.csv")[-1]
+
+    module.main(["--resume", str(checkpoints[0]), "--total-steps", str(per_iteration * (stopped["iteration"] + 3))])
+    resumed = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
+    assert resumed["iteration"] == stopped["iteration"] + 3
+    assert resumed["wall_time_s"] > stopped["wall_time_s"]
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_max_wall_time_stops_with_a_final_evaluation(tmp_path, module, tiny, per_iteration):
+    out = tmp_path / "run"
+    row = module.main(["--env", "Pendulum-v1", "--total-steps", "10000000", "--out", str(out),
+                       "--max-wall-time-s", "4", "--log-interval", "0", "--eval-interval", "0", *tiny])
+    final = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
+    assert 4.0 <= final["wall_time_s"] < 30.0 and per_iteration * final["iteration"] < 10_000_000
+    assert row["env_steps"] == per_iteration * final["iteration"]
+    assert float(row["eval_return"]) < 0  # evaluated at the end (Pendulum returns are negative)
+    # the budget counts across resumes: a resume under the same budget has nothing left to do
+    module.main(["--resume", str(out / "checkpoints" / "final.pt")])
+    again = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
+    assert again["iteration"] == final["iteration"]

@@ -39,6 +39,7 @@ Run ``python ppo_baseline.py --env T1JoystickFlatTerrain`` (defaults from hparam
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import math
@@ -168,8 +169,10 @@ class Args:
     """rewards are multiplied by this before learning (logged returns are unscaled)"""
 
 
-# Fields that shape the networks or the meaning of a checkpoint: a resumed run keeps them.
-FROZEN_ON_RESUME = ("env", "actor_hidden_dims", "critic_hidden_dims", "activation", "obs_normalization")
+# Fields that shape the networks or the meaning of a checkpoint (num_envs x num_steps_per_env turns
+# the iteration counter into env steps): a resumed run keeps them.
+FROZEN_ON_RESUME = ("env", "num_envs", "num_steps_per_env", "actor_hidden_dims", "critic_hidden_dims", "activation",
+                    "obs_normalization")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -286,6 +289,11 @@ def validate(args: Args) -> None:
     if args.device == "cuda" and not torch.cuda.is_available():
         raise ConfigError("--device cuda was asked for but torch sees no CUDA device; use --device cpu")
     check_env_options(args.env, **env_options_of(args))
+    if args.out and not args.resume:
+        existing = Path(args.out)
+        if (existing / "metrics.csv").exists() or any((existing / "checkpoints").glob("*.pt")):
+            raise ConfigError(f"--out {args.out} already holds a run; continue it with --resume "
+                              f"{existing / 'checkpoints'}/<checkpoint>.pt, or pass a new --out")
 
 
 def load_checkpoint(path: str | Path) -> dict:
@@ -668,6 +676,14 @@ class PPO(nn.Module):
 # ----------------------------------------------------------------------------------------------
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 class MetricsLogger:
     """One row per log call to metrics.csv (columns fixed by the first row), TensorBoard, wandb."""
 
@@ -683,13 +699,17 @@ class MetricsLogger:
                 rows = list(reader)
             if self.columns and "env_steps" in self.columns and resume_env_steps is not None:
                 column = self.columns.index("env_steps")
-                kept = [row for row in rows if int(float(row[column])) <= resume_env_steps]
-                if len(kept) < len(rows):
-                    partial = self.csv_path.with_suffix(".csv.tmp")
-                    with open(partial, "w", newline="") as f:
-                        csv.writer(f).writerows([self.columns, *kept])
-                    os.replace(partial, self.csv_path)
-                    print(f"metrics.csv: dropped {len(rows) - len(kept)} rows logged after env step "
+                readable = [row for row in rows if len(row) == len(self.columns) and _is_number(row[column])]
+                kept = [row for row in readable if float(row[column]) <= resume_env_steps]
+                # rewritten even when nothing is dropped: a row torn by a crash would swallow the next
+                partial = self.csv_path.with_suffix(".csv.tmp")
+                with open(partial, "w", newline="") as f:
+                    csv.writer(f).writerows([self.columns, *kept])
+                os.replace(partial, self.csv_path)
+                if len(rows) > len(readable):
+                    print(f"metrics.csv: dropped {len(rows) - len(readable)} unreadable rows (torn by a crash?)")
+                if len(readable) > len(kept):
+                    print(f"metrics.csv: dropped {len(readable) - len(kept)} rows logged after env step "
                           f"{resume_env_steps} (the checkpoint's); the resumed run logs them again")
         from torch.utils.tensorboard import SummaryWriter
 
@@ -741,6 +761,18 @@ def save_checkpoint(path: Path, agent: PPO, args: Args, counters: dict) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
     os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def signals_caught(*signums: int):
+    """Within the block, the given signals are only recorded (in the yielded list), not acted on."""
+    received: list[int] = []
+    previous = {signum: signal.signal(signum, lambda signum, frame: received.append(signum)) for signum in signums}
+    try:
+        yield received
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def restore_rng(rng: dict) -> None:
@@ -874,107 +906,103 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     def checkpoint_now(name: str) -> None:
         save_checkpoint(run_dir / "checkpoints" / name, agent, args, dict(counters))
 
+    def budget_spent(seconds: float) -> bool:
+        return bool(args.max_wall_time_s) and seconds >= args.max_wall_time_s
+
     # SIGTERM (a cluster's preemption, `timeout`) or Ctrl-C ends the iteration in flight, then the
     # run writes a checkpoint to resume from and stops cleanly.
-    stop_signal: list[int] = []
-    previous_handlers = {sig: signal.signal(sig, lambda signum, frame: stop_signal.append(signum))
-                         for sig in (signal.SIGTERM, signal.SIGINT)}
+    with signals_caught(signal.SIGTERM, signal.SIGINT) as stop_signal:
+        # The loop ends only where done_training is decided, so its last iteration evaluates.
+        done_training = counters["iteration"] >= total_iterations or budget_spent(counters["wall_time_s"])
+        while not done_training and not stop_signal:
+            iteration_start = time.perf_counter()
+            eval_time = 0.0  # wall_time_s leaves evaluations out: their cost depends on eval_interval
+            iteration = counters["iteration"]
+            if args.schedule == "linear":
+                agent.set_learning_rate(iteration / total_iterations)
 
-    def out_of_time() -> bool:
-        return bool(args.max_wall_time_s) and counters["wall_time_s"] >= args.max_wall_time_s
-
-    while counters["iteration"] < total_iterations and not out_of_time() and not stop_signal:
-        iteration_start = time.perf_counter()
-        eval_time = 0.0  # wall_time_s leaves evaluations out: their cost depends on eval_interval
-        iteration = counters["iteration"]
-        if args.schedule == "linear":
-            agent.set_learning_rate(iteration / total_iterations)
-
-        # --- rollout: the normaliser and the policy stay fixed until the update ---
-        with torch.no_grad():
-            storage.old_log_std.copy_(agent.actor.log_std)
-            for t in range(args.num_steps_per_env):
+            # --- rollout: the normaliser and the policy stay fixed until the update ---
+            with torch.no_grad():
+                storage.old_log_std.copy_(agent.actor.log_std)
+                for t in range(args.num_steps_per_env):
+                    step_begin()
+                    actions, means = explore(obs)
+                    storage.actions[t], storage.means[t] = actions, means  # copied out before the next replay
+                    storage.obs[t], storage.critic_obs[t] = obs, critic_obs
+                    obs, rewards, dones, infos = envs.step(storage.actions[t].clamp(-1.0, 1.0))
+                    critic_obs = infos["critic_obs"]
+                    storage.final_critic_obs[t] = infos["final_critic_obs"]
+                    storage.rewards[t] = rewards * args.reward_scale
+                    storage.dones[t], storage.time_outs[t] = dones, infos["time_outs"]
+                    episode_return_sum += (infos["episode_return"] * dones).sum()
+                    episode_length_sum += (infos["episode_length"] * dones).sum()
+                    episode_count += dones.sum()
+                storage.last_critic_obs.copy_(critic_obs)
                 step_begin()
-                actions, means = explore(obs)
-                storage.actions[t], storage.means[t] = actions, means  # copied out before the next replay
-                storage.obs[t], storage.critic_obs[t] = obs, critic_obs
-                obs, rewards, dones, infos = envs.step(storage.actions[t].clamp(-1.0, 1.0))
-                critic_obs = infos["critic_obs"]
-                storage.final_critic_obs[t] = infos["final_critic_obs"]
-                storage.rewards[t] = rewards * args.reward_scale
-                storage.dones[t], storage.time_outs[t] = dones, infos["time_outs"]
-                episode_return_sum += (infos["episode_return"] * dones).sum()
-                episode_length_sum += (infos["episode_length"] * dones).sum()
-                episode_count += dones.sum()
-            storage.last_critic_obs.copy_(critic_obs)
-            step_begin()
-            storage.compute_returns(score_rollout, args.gamma, args.gae_lambda)
+                storage.compute_returns(score_rollout, args.gamma, args.gae_lambda)
 
-        # --- update ---
-        for batch in storage.minibatches(args.num_epochs, args.num_minibatches):
-            step_begin()
-            for key, value in update(batch).items():
-                metric_sums[key] = metric_sums[key] + value if key in metric_sums else value.clone()
-        metric_count += updates_per_iteration
-        counters["updates"] += updates_per_iteration
-        agent.update_normalizers(storage.obs.flatten(0, 1), storage.critic_obs.flatten(0, 1))
+            # --- update ---
+            for batch in storage.minibatches(args.num_epochs, args.num_minibatches):
+                step_begin()
+                for key, value in update(batch).items():
+                    metric_sums[key] = metric_sums[key] + value if key in metric_sums else value.clone()
+            metric_count += updates_per_iteration
+            counters["updates"] += updates_per_iteration
+            agent.update_normalizers(storage.obs.flatten(0, 1), storage.critic_obs.flatten(0, 1))
 
-        counters["iteration"] = iteration = iteration + 1
-        progress.update(steps_per_iteration)
-        interval_iterations += 1
+            counters["iteration"] = iteration = iteration + 1
+            progress.update(steps_per_iteration)
+            interval_iterations += 1
 
-        done_training = iteration >= total_iterations or (
-            bool(args.max_wall_time_s)
-            and counters["wall_time_s"] + time.perf_counter() - iteration_start >= args.max_wall_time_s
-        )
-        if args.eval_interval and iteration % args.eval_interval == 0 or done_training:
-            record = bool(args.render_interval) and (iteration % args.render_interval == 0 or done_training)
-            eval_start = time.perf_counter()
-            eval_return, eval_length, frames = evaluate(agent, policy, eval_envs, record, stop_signal)
-            if stop_signal:  # cut short: a partial evaluation is no evaluation
-                eval_return, eval_length, frames = float("nan"), float("nan"), []
-            last_eval = (eval_return, eval_length)
-            if frames:
-                write_video(run_dir / f"eval_{iteration * steps_per_iteration}.mp4", frames, fps=50)
-            eval_time = time.perf_counter() - eval_start
-        if args.log_interval and iteration % args.log_interval == 0 or done_training or (
-            args.eval_interval and iteration % args.eval_interval == 0
-        ):
-            elapsed = time.perf_counter() - interval_start - eval_time
-            count = episode_count.item()
-            row = {
-                "env_steps": iteration * steps_per_iteration,
-                "iteration": iteration,
-                "wall_time_s": counters["wall_time_s"] + time.perf_counter() - iteration_start - eval_time,
-                "env_steps_per_s": interval_iterations * steps_per_iteration / max(elapsed, 1e-9),
-                "iteration_s": elapsed / max(interval_iterations, 1),
-                "train_return": episode_return_sum.item() / count if count else float("nan"),
-                "train_length": episode_length_sum.item() / count if count else float("nan"),
-                "eval_return": last_eval[0],
-                "eval_length": last_eval[1],
-                **{k: v.item() / max(metric_count, 1) for k, v in metric_sums.items()},
-                "learning_rate": agent.lr.item(),
-                "action_std": agent.actor.log_std.exp().mean().item(),
-                **{f"env/{k}": v.float().mean().item() for k, v in infos["log"].items()},
-            }
-            logger.log(row)
-            progress.set_postfix(ret=f"{row['train_return']:.3g}", eval=f"{last_eval[0]:.3g}")
-            last_eval = (float("nan"), float("nan"))
-            episode_return_sum.zero_(), episode_length_sum.zero_(), episode_count.zero_()
-            metric_sums, metric_count = {}, 0
-            interval_start, interval_iterations = time.perf_counter(), 0
-        counters["wall_time_s"] += time.perf_counter() - iteration_start - eval_time
-        if args.save_interval and iteration % args.save_interval == 0 and not done_training:
-            checkpoint_now(f"step_{iteration * steps_per_iteration}.pt")
-    for sig, handler in previous_handlers.items():
-        signal.signal(sig, handler)
-    if stop_signal:
-        name = f"step_{counters['iteration'] * steps_per_iteration}.pt"
-        checkpoint_now(name)
-        print(f"stopped by {signal.Signals(stop_signal[0]).name}; continue with --resume "
-              f"{run_dir / 'checkpoints' / name}")
-    else:
-        checkpoint_now("final.pt")
+            done_training = iteration >= total_iterations or budget_spent(
+                counters["wall_time_s"] + time.perf_counter() - iteration_start
+            )
+            if args.eval_interval and iteration % args.eval_interval == 0 or done_training:
+                record = bool(args.render_interval) and (iteration % args.render_interval == 0 or done_training)
+                eval_start = time.perf_counter()
+                eval_return, eval_length, frames = evaluate(agent, policy, eval_envs, record, stop_signal)
+                if stop_signal:  # cut short: a partial evaluation is no evaluation
+                    eval_return, eval_length, frames = float("nan"), float("nan"), []
+                last_eval = (eval_return, eval_length)
+                if frames:
+                    write_video(run_dir / f"eval_{iteration * steps_per_iteration}.mp4", frames, fps=50)
+                eval_time = time.perf_counter() - eval_start
+            if args.log_interval and iteration % args.log_interval == 0 or done_training or (
+                args.eval_interval and iteration % args.eval_interval == 0
+            ):
+                elapsed = time.perf_counter() - interval_start - eval_time
+                count = episode_count.item()
+                row = {
+                    "env_steps": iteration * steps_per_iteration,
+                    "iteration": iteration,
+                    "wall_time_s": counters["wall_time_s"] + time.perf_counter() - iteration_start - eval_time,
+                    "env_steps_per_s": interval_iterations * steps_per_iteration / max(elapsed, 1e-9),
+                    "iteration_s": elapsed / max(interval_iterations, 1),
+                    "train_return": episode_return_sum.item() / count if count else float("nan"),
+                    "train_length": episode_length_sum.item() / count if count else float("nan"),
+                    "eval_return": last_eval[0],
+                    "eval_length": last_eval[1],
+                    **{k: v.item() / max(metric_count, 1) for k, v in metric_sums.items()},
+                    "learning_rate": agent.lr.item(),
+                    "action_std": agent.actor.log_std.exp().mean().item(),
+                    **{f"env/{k}": v.float().mean().item() for k, v in infos["log"].items()},
+                }
+                logger.log(row)
+                progress.set_postfix(ret=f"{row['train_return']:.3g}", eval=f"{last_eval[0]:.3g}")
+                last_eval = (float("nan"), float("nan"))
+                episode_return_sum.zero_(), episode_length_sum.zero_(), episode_count.zero_()
+                metric_sums, metric_count = {}, 0
+                interval_start, interval_iterations = time.perf_counter(), 0
+            counters["wall_time_s"] += time.perf_counter() - iteration_start - eval_time
+            if args.save_interval and iteration % args.save_interval == 0 and not done_training:
+                checkpoint_now(f"step_{iteration * steps_per_iteration}.pt")
+        if stop_signal:
+            name = f"step_{counters['iteration'] * steps_per_iteration}.pt"
+            checkpoint_now(name)
+            print(f"stopped by {signal.Signals(stop_signal[0]).name}; continue with --resume "
+                  f"{run_dir / 'checkpoints' / name}")
+        else:
+            checkpoint_now("final.pt")
     progress.close()
     logger.close()
     envs.close()

@@ -92,13 +92,50 @@ def test_sigterm_writes_a_checkpoint_that_resumes(tmp_path, preempt, module, tin
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
 def test_max_wall_time_stops_with_a_final_evaluation(tmp_path, module, tiny, per_iteration):
     out = tmp_path / "run"
+    # a row every iteration: logging must not push the clock past the budget unevaluated
     row = module.main(["--env", "Pendulum-v1", "--total-steps", "10000000", "--out", str(out),
-                       "--max-wall-time-s", "4", "--log-interval", "0", "--eval-interval", "0", *tiny])
+                       "--max-wall-time-s", "4", "--log-interval", "1", "--eval-interval", "0", *tiny])
     final = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
     assert 4.0 <= final["wall_time_s"] < 30.0 and per_iteration * final["iteration"] < 10_000_000
-    assert row["env_steps"] == per_iteration * final["iteration"]
+    assert row["env_steps"] == per_iteration * final["iteration"] == env_steps_column(out / "metrics.csv")[-1]
     assert float(row["eval_return"]) < 0  # evaluated at the end (Pendulum returns are negative)
     # the budget counts across resumes: a resume under the same budget has nothing left to do
     module.main(["--resume", str(out / "checkpoints" / "final.pt")])
     again = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
     assert again["iteration"] == final["iteration"]
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_a_fresh_run_into_a_directory_that_holds_a_run_is_refused(tmp_path, capsys, module, tiny, per_iteration):
+    out = tmp_path / "run"
+    module.main(["--env", "Pendulum-v1", "--total-steps", str(2 * per_iteration), "--out", str(out), *tiny])
+    before = {path: path.read_bytes() for path in out.rglob("*") if path.is_file()}
+    with pytest.raises(SystemExit) as stop:
+        module.main(["--env", "Pendulum-v1", "--total-steps", str(2 * per_iteration), "--out", str(out), *tiny])
+    assert stop.value.code == (f"{module.__name__}.py: error: --out {out} already holds a run; continue it with "
+                               f"--resume {out / 'checkpoints'}/<checkpoint>.pt, or pass a new --out")
+    assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS[1:])
+def test_sac_and_ppo_keep_num_envs_on_resume(tmp_path, module, tiny, per_iteration):
+    """Their counters count iterations, and num_envs turns them into env steps (fast_td3.py counts env
+    steps and accepts a new --num-envs: tests/test_fast_td3_cli.py)."""
+    out = tmp_path / "run"
+    module.main(["--env", "Pendulum-v1", "--total-steps", str(2 * per_iteration), "--out", str(out), *tiny])
+    with pytest.raises(SystemExit) as stop:
+        module.main(["--resume", str(out / "checkpoints" / "final.pt"), "--num-envs", "4"])
+    assert "--num-envs cannot change " in stop.value.code and "start a new run instead" in stop.value.code
+
+
+def test_a_torn_metrics_file_is_repaired_on_resume(tmp_path, capsys):
+    """A crash mid-write leaves a blank or partial row, and no newline: the resume keeps every
+    readable row and the next row starts on a line of its own."""
+    out = tmp_path / "run"
+    fast_td3.main(["--env", "Pendulum-v1", "--total-steps", "8", "--out", str(out), "--log-interval", "2",
+                   "--eval-interval", "0", *OFF_POLICY])
+    with open(out / "metrics.csv", "a") as f:
+        f.write("\n10,5,1.5")  # a blank line, then a row torn after three fields
+    fast_td3.main(["--resume", str(out / "checkpoints" / "final.pt"), "--total-steps", "12"])
+    assert "metrics.csv: dropped 2 unreadable rows (torn by a crash?)" in capsys.readouterr().out
+    assert env_steps_column(out / "metrics.csv") == [4, 8, 12]

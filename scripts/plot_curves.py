@@ -49,6 +49,9 @@ def run_curve(path: Path) -> dict[str, list[float]]:
                 curve["return"].append(value)
     if not curve["return"]:
         raise SystemExit(f"plot_curves.py: error: {path} has no evaluation rows (eval_return is empty in every row)")
+    if any(later < earlier for earlier, later in zip(curve["env_step"], curve["env_step"][1:])):
+        raise SystemExit(f"plot_curves.py: error: {path}: env_steps goes backwards (two runs in one file?); "
+                         "keep one run per metrics.csv")
     return curve
 
 

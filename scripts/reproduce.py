@@ -6,10 +6,11 @@ next to the FastTD3 report's curves.
 
 Each script runs in ``OUT/<script>`` with ``--max-wall-time-s BUDGET`` (its ``wall_time_s`` clock:
 compiles count, evaluations do not), one after the other. Run the same command again after an
-interruption: a script whose run has ``checkpoints/final.pt`` is done and skipped, one with a
-``step_*.pt`` checkpoint resumes from its newest, the rest start. SIGTERM or Ctrl-C is passed on to
-the running script, which writes a checkpoint and stops; so is the script's exit status. Flags after
-``--`` go to every script that starts (they must be flags all of them know, for example
+interruption: a script whose run has ``checkpoints/final.pt`` is done and skipped (continued, with
+a larger ``--budget-s``), one with a ``step_*.pt`` checkpoint resumes from its newest, one that
+never wrote a checkpoint is moved aside and starts again, the rest start. SIGTERM or Ctrl-C is
+passed on to the running script, which writes a checkpoint and stops; so is the script's exit
+status. Flags after ``--`` go to every script that starts (they must be flags all of them know, for example
 ``--seed 2``). With ``--reference``, writes ``OUT/curves.png`` and prints every curve read off at
 the ``--at`` times (see scripts/plot_curves.py).
 """
@@ -21,7 +22,10 @@ import importlib.util
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
+
+import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = ("fast_td3", "fast_sac", "ppo_baseline")
@@ -29,32 +33,44 @@ LABELS = {"fast_td3": "FastTD3", "fast_sac": "FastSAC", "ppo_baseline": "PPO"}
 
 
 def command_for(script: str, run_dir: Path, env: str, budget_s: float, extra: list[str]) -> list[str] | None:
-    """The command that continues ``script``'s run in ``run_dir``; None when it is finished."""
+    """The command that continues ``script``'s run in ``run_dir`` up to ``budget_s``; None when it
+    is finished (a final.pt written under this budget or a larger one)."""
     checkpoints = run_dir / "checkpoints"
+    base = [sys.executable, str(REPO / f"{script}.py")]
     if (checkpoints / "final.pt").exists():
+        with open(run_dir / "config.yaml") as f:
+            spent_budget = yaml.safe_load(f)["max_wall_time_s"]
+        if spent_budget and spent_budget < budget_s:  # a larger budget continues the finished run
+            return [*base, "--resume", str(checkpoints / "final.pt"), "--max-wall-time-s", str(budget_s)]
         return None
     partial = sorted(checkpoints.glob("step_*.pt"), key=lambda p: int(p.stem.removeprefix("step_")))
-    base = [sys.executable, str(REPO / f"{script}.py")]
     if partial:
-        return [*base, "--resume", str(partial[-1])]
+        return [*base, "--resume", str(partial[-1]), "--max-wall-time-s", str(budget_s)]
     return [*base, "--env", env, "--out", str(run_dir), "--max-wall-time-s", str(budget_s), *extra]
 
 
 def run(command: list[str]) -> int:
-    """Runs ``command``, passing SIGTERM and SIGINT on to it; returns its exit status."""
-    process = subprocess.Popen(command)
+    """Runs ``command``, passing SIGTERM and SIGINT on to it; returns its exit status (128 + N when
+    a signal N stopped it, as a shell reports it)."""
     received: list[int] = []
+    process: list[subprocess.Popen] = []
 
     def forward(signum, frame):
         received.append(signum)
-        process.send_signal(signum)
+        if process:
+            process[0].send_signal(signum)
 
     previous = {sig: signal.signal(sig, forward) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
-        status = process.wait()
+        process.append(subprocess.Popen(command))
+        if received:  # arrived while it was starting
+            process[0].send_signal(received[0])
+        status = process[0].wait()
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+    if status < 0:  # killed by signal -status
+        return 128 - status
     return 128 + received[0] if received and status == 0 else status
 
 
@@ -75,7 +91,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--budget-s must be positive, got {args.budget_s:g}")
 
     for script in args.scripts:
-        command = command_for(script, args.out / script, args.env, args.budget_s, extra)
+        run_dir = args.out / script
+        if (run_dir / "metrics.csv").exists() and not any((run_dir / "checkpoints").glob("*.pt")):
+            # stopped before its first checkpoint (killed, out of memory): nothing to resume from
+            aside = run_dir.with_name(f"{script}.abandoned-{time.strftime('%Y%m%d-%H%M%S')}")
+            run_dir.rename(aside)
+            print(f"reproduce: {script} has no checkpoint to resume from; moved it to {aside}, starting again")
+        command = command_for(script, run_dir, args.env, args.budget_s, extra)
         if command is None:
             print(f"reproduce: {script} is done ({args.out / script / 'checkpoints' / 'final.pt'})")
             continue

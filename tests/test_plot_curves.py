@@ -64,3 +64,8 @@ def test_a_single_algorithm_file_and_bad_input_are_named(files, tmp_path):
     write_metrics(empty, [{"env_steps": 10, "wall_time_s": 1.0, "eval_return": "nan", "train_return": 0.0}])
     with pytest.raises(SystemExit, match="has no evaluation rows"):
         plot_curves.main(["--reference", str(reference), "--task", "Task", "--run", f"x={empty}"])
+    twice = tmp_path / "twice.csv"
+    write_metrics(twice, [{"env_steps": s, "wall_time_s": t, "eval_return": -1.0, "train_return": 0.0}
+                          for s, t in ((10, 1.0), (20, 2.0), (10, 1.0))])
+    with pytest.raises(SystemExit, match=r"env_steps goes backwards \(two runs in one file\?\)"):
+        plot_curves.main(["--reference", str(reference), "--task", "Task", "--run", f"x={twice}"])

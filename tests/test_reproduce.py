@@ -48,7 +48,13 @@ def test_a_partial_run_resumes_from_its_newest_checkpoint(tmp_path):
     for steps in (9, 10, 2):
         (checkpoints / f"step_{steps}.pt").touch()
     command = reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, ["--seed", "2"])
-    assert command[1:] == [str(SCRIPT.parents[1] / "fast_td3.py"), "--resume", str(checkpoints / "step_10.pt")]
+    assert command[1:] == [str(SCRIPT.parents[1] / "fast_td3.py"), "--resume", str(checkpoints / "step_10.pt"),
+                           "--max-wall-time-s", "60"]
+    (checkpoints / "final.pt").touch()
+    (tmp_path / "fast_td3" / "config.yaml").write_text("max_wall_time_s: 60\n")
+    assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, []) is None
+    assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 90, [])[2:] == [
+        "--resume", str(checkpoints / "final.pt"), "--max-wall-time-s", "90"]  # a larger budget continues it
     fresh = reproduce.command_for("fast_sac", tmp_path / "fast_sac", "Pendulum-v1", 60, ["--seed", "2"])
     assert fresh[2:] == ["--env", "Pendulum-v1", "--out", str(tmp_path / "fast_sac"), "--max-wall-time-s", "60",
                          "--seed", "2"]
@@ -70,3 +76,21 @@ def test_sigterm_reaches_the_running_script_and_stops_the_rest(tmp_path):
     assert len(list((out / "fast_td3" / "checkpoints").glob("step_*.pt"))) == 1
     assert "reproduce: fast_td3 stopped (exit status 143); run the same command again to continue" in stdout
     assert not (out / "ppo_baseline").exists()
+
+
+def test_a_child_killed_by_a_signal_reports_128_plus_the_signal():
+    kill_self = "import os, signal; os.kill(os.getpid(), signal.SIGKILL)"
+    assert reproduce.run([sys.executable, "-c", kill_self]) == 128 + signal.SIGKILL
+    assert reproduce.run([sys.executable, "-c", "raise SystemExit(3)"]) == 3
+
+
+def test_a_run_without_any_checkpoint_is_moved_aside_and_started_again(tmp_path, capsys):
+    out = tmp_path / "repro"
+    (out / "fast_td3" / "checkpoints").mkdir(parents=True)
+    (out / "fast_td3" / "metrics.csv").write_text("env_steps,wall_time_s\n4,1.0\n")  # killed before a checkpoint
+    assert reproduce.main(["--env", "Pendulum-v1", "--budget-s", "2", "--out", str(out), "--scripts", "fast_td3",
+                           "--", *COMMON]) == 0
+    (aside,) = out.glob("fast_td3.abandoned-*")
+    assert (aside / "metrics.csv").read_text() == "env_steps,wall_time_s\n4,1.0\n"  # kept, untouched
+    assert f"reproduce: fast_td3 has no checkpoint to resume from; moved it to {aside}" in capsys.readouterr().out
+    assert (out / "fast_td3" / "checkpoints" / "final.pt").exists()

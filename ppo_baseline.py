@@ -767,12 +767,12 @@ def save_checkpoint(path: Path, agent: PPO, args: Args, counters: dict) -> None:
 def signals_caught(*signums: int):
     """Within the block, the given signals are only recorded (in the yielded list), not acted on."""
     received: list[int] = []
-    previous = {signum: signal.signal(signum, lambda signum, frame: received.append(signum)) for signum in signums}
+    previous = {sig: signal.signal(sig, lambda signum, frame: received.append(signum)) for sig in signums}
     try:
         yield received
     finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def restore_rng(rng: dict) -> None:

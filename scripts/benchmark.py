@@ -13,6 +13,11 @@ with a host clock around a device synchronisation, because JAX runs on its own s
 Floors: arithmetic at the card's bf16 matmul rate measured here, memory traffic at the
 device-to-device copy bandwidth measured here, and the bare physics for the env step. It prints a
 table and writes JSON. On CPU it runs at tiny sizes (the test suite's smoke test).
+
+With ``--profile`` it then runs torch.profiler over a few critic and, apart, actor updates, called as
+they are timed, and reports per update the kernels (ops on CPU) with the most self device time, the
+kernel count, and device-busy time against the measured wall time (the rest is launch overhead and
+idle gaps): printed after the main table and put in the JSON under "profile".
 """
 
 from __future__ import annotations
@@ -107,7 +112,40 @@ def bare_physics(envs, repeats: int):
     return time_host(run, envs.device, repeats, warmup=2), substeps
 
 
-def benchmark(args: fast_td3.Args, repeats: int) -> dict:
+def profile_update(step, device, wall: float, steps: int = 5, top: int = 12) -> dict:
+    """Profile ``steps`` calls of ``step`` (after warm-up); kernels by self device time, per update."""
+    from torch.autograd import DeviceType
+    from torch.profiler import ProfilerActivity, profile
+
+    on_cuda = device.type == "cuda"
+    for _ in range(3):
+        step()
+    sync(device)
+    with profile(activities=[ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if on_cuda else [])) as prof:
+        for _ in range(steps):
+            step()
+        sync(device)
+
+    def self_us(event) -> float:  # key_averages times are microseconds
+        if not on_cuda:
+            return float(event.self_cpu_time_total)
+        value = getattr(event, "self_device_time_total", None)  # newer torch; older: self_cuda_time_total
+        return float(value if value is not None else getattr(event, "self_cuda_time_total", 0.0))
+
+    averages = [event for event in prof.key_averages() if self_us(event) > 0]
+    # on CUDA keep the device-side events (kernels, memcpys): CPU ops also carry their kernels' time
+    kernels = [event for event in averages if (getattr(event, "device_type", None) != DeviceType.CPU) == on_cuda]
+    kernels = sorted(kernels or averages, key=self_us, reverse=True)
+    total = sum(map(self_us, kernels))
+    busy_ms = total / steps / 1e3
+    return {"steps": steps, "wall_ms": wall * 1e3, "busy_ms": busy_ms, "gap_ms": wall * 1e3 - busy_ms,
+            "launches": sum(event.count for event in kernels) / steps, "distinct_kernels": len(kernels),
+            "kernels": [{"name": str(event.key), "ms": self_us(event) / steps / 1e3,
+                         "calls": event.count / steps, "share": self_us(event) / total}
+                        for event in kernels[:top]]}
+
+
+def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
                           ("cpu" if args.device == "auto" else args.device))
     on_cuda = device.type == "cuda"
@@ -165,8 +203,17 @@ def benchmark(args: fast_td3.Args, repeats: int) -> dict:
             torch.compiler.cudagraph_mark_step_begin()
         return update_critic(batch)
 
+    def actor_step():
+        # As in training, where a CUDA-graph step is marked before each critic update and the actor
+        # update runs in that step. Back to back without a mark, cudagraph trees may take the calls
+        # for one step whose earlier outputs are still live, and time a path (re-recording, output
+        # copies, eager fallback) that training never takes.
+        if on_cuda:
+            torch.compiler.cudagraph_mark_step_begin()
+        return update_actor(batch)
+
     results["critic_update"] = time_torch(critic_step, device, repeats, warmup=5)
-    results["actor_update"] = time_torch(lambda: update_actor(batch), device, repeats, warmup=5)
+    results["actor_update"] = time_torch(actor_step, device, repeats, warmup=5)
 
     def iteration():
         with torch.no_grad():
@@ -185,6 +232,8 @@ def benchmark(args: fast_td3.Args, repeats: int) -> dict:
             agent.soft_update(actor_too=False)
 
     results["iteration"] = time_host(iteration, device, repeats, warmup=3)
+    profiles = {"critic_update": profile_update(critic_step, device, results["critic_update"]),
+                "actor_update": profile_update(actor_step, device, results["actor_update"])} if profile else None
 
     # --- floors ---
     ceilings = measure_ceilings(device)
@@ -218,7 +267,7 @@ def benchmark(args: fast_td3.Args, repeats: int) -> dict:
         "seconds": results, "floor_seconds": floors, "ceilings": ceilings,
         "env_steps_per_s": args.num_envs / results["env_step"],
         "iterations_per_s": 1.0 / results["iteration"],
-        "training_env_steps_per_s": args.num_envs / results["iteration"],
+        "training_env_steps_per_s": args.num_envs / results["iteration"], "profile": profiles,
     }
 
 
@@ -241,6 +290,20 @@ def table(report: dict) -> str:
     return "\n".join(lines)
 
 
+def profile_table(report: dict) -> str:
+    unit, kind = ("device", "kernel") if report["device"].startswith("cuda") else ("CPU (self op time)", "op")
+    lines = []
+    for update, summary in report["profile"].items():
+        lines.append(f"profile {update}: wall {summary['wall_ms']:.3f} ms, busy on {unit} {summary['busy_ms']:.3f} ms, "
+                     f"gap {summary['gap_ms']:.3f} ms; {summary['launches']:.0f} {kind} calls, "
+                     f"{summary['distinct_kernels']} distinct {kind}s per update")
+        lines.append(f"  {kind:<60}{'ms':>9}{'calls':>7}{'share':>7}")
+        for kernel in summary["kernels"]:
+            name = kernel["name"] if len(kernel["name"]) <= 58 else kernel["name"][:55] + "..."
+            lines.append(f"  {name:<60}{kernel['ms']:9.3f}{kernel['calls']:7.0f}{kernel['share']:7.1%}")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--" in argv:
@@ -252,12 +315,15 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--num-envs", type=int, nargs="+", default=[1024])
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--out", type=Path, default=None, help="JSON file for the reports")
+    parser.add_argument("--profile", action="store_true", help="profile the critic and actor updates too")
     options = parser.parse_args(argv)
     reports = []
     for num_envs in options.num_envs:
         args, _ = fast_td3.parse_args(["--env", options.env, "--num-envs", str(num_envs), *overrides])
-        report = benchmark(args, options.repeats)
+        report = benchmark(args, options.repeats, options.profile)
         print(table(report), flush=True)
+        if options.profile:
+            print(profile_table(report), flush=True)
         reports.append(report)
     if options.out:
         options.out.write_text(json.dumps(reports, indent=2))

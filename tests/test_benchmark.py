@@ -33,3 +33,20 @@ def test_benchmark_smoke_on_cpu(tmp_path):
     expected_flops = 16 * (actor_forward + 4 * critic_forward)
     assert abs(report["floor_seconds"]["critic_update"] * report["ceilings"]["bf16_flops"] - expected_flops) < 1e-3
     assert report["iterations_per_s"] > 0
+
+
+def test_benchmark_profile_on_cpu(tmp_path, capsys):
+    benchmark = load_benchmark()
+    out = tmp_path / "bench.json"
+    reports = benchmark.main(["--env", "Pendulum-v1", "--num-envs", "2", "--repeats", "2", "--profile",
+                              "--out", str(out), "--", "--device", "cpu", "--batch-size", "16",
+                              "--buffer-size", "50", "--actor-hidden-dims", "8", "--critic-hidden-dims", "8",
+                              "--num-atoms", "5"])
+    profile = json.loads(out.read_text())[0]["profile"]
+    assert profile == reports[0]["profile"] and set(profile) == {"critic_update", "actor_update"}
+    for summary in profile.values():
+        assert summary["kernels"] and summary["distinct_kernels"] >= len(summary["kernels"])
+        assert summary["wall_ms"] > 0 and summary["busy_ms"] > 0 and summary["launches"] > 0
+        for kernel in summary["kernels"]:
+            assert 0 < kernel["share"] <= 1 and kernel["ms"] > 0 and kernel["calls"] > 0
+    assert "profile critic_update" in capsys.readouterr().out

@@ -10,21 +10,23 @@ maps a user-facing name (or alias) to ``(canonical_name, suite)``; ``suite`` sel
   other robot variants, :mod:`envs.humanoidbench`), both stepped on CPU MuJoCo in SubprocVecEnv
 - ``gymnasium``: any other gymnasium id, :mod:`envs.gym_vec`
 
-Suite-specific options (domain randomisation, push perturbations, ...) are keyword arguments of
-``make_env``; a suite that cannot honour an option set away from its neutral value refuses it
-instead of ignoring it.
+Suite-specific options (domain randomisation, push perturbations, worker processes, ...) are
+keyword arguments of ``make_env``; a suite that cannot honour an option set away from its neutral
+value refuses it instead of ignoring it.
 """
 
 from __future__ import annotations
 
 import difflib
+import os
 from typing import Any
 
 import torch
 
 from envs.base import VecEnv
 
-__all__ = ["EnvError", "VecEnv", "check_env_options", "make_env", "resolve_env"]
+__all__ = ["EnvError", "VecEnv", "auto_num_workers", "check_env_options", "make_env", "resolve_env",
+           "resolve_num_workers"]
 
 
 class EnvError(ValueError):
@@ -70,6 +72,7 @@ NEUTRAL_OPTIONS: dict[str, Any] = {
     "tuned_reward": False,
     "physics_impl": "jax",
     "menagerie_path": None,
+    "num_workers": None,  # CPU suites: worker processes (None: auto_num_workers)
 }
 
 
@@ -85,17 +88,50 @@ def _refuse_unsupported(suite: str, options: dict[str, Any], supported: set[str]
 
 
 def _supported_options(canonical: str, suite: str) -> set[str]:
-    if suite == "playground":
-        return set(NEUTRAL_OPTIONS)
+    if suite == "playground":  # one process steps every env on the accelerator: no workers
+        return set(NEUTRAL_OPTIONS) - {"num_workers"}
     if canonical.startswith("HBLike-"):  # builds its robot from Menagerie's unitree_h1
-        return {"episode_length", "menagerie_path"}
-    return {"episode_length"}
+        return {"episode_length", "menagerie_path", "num_workers"}
+    return {"episode_length", "num_workers"}
 
 
-def check_env_options(name: str, **options: Any) -> None:
-    """Raises EnvError for an unknown task or an option its suite cannot honour (cheap: no env built)."""
+def auto_num_workers(num_envs: int, at_most: int | None = None) -> int:
+    """The CPU suites' default number of worker processes: the largest divisor of ``num_envs`` that
+    is at most the CPU count (and at most ``at_most`` when given), so that every worker steps the
+    same number of envs."""
+    limit = os.cpu_count() or 1
+    if at_most is not None:
+        limit = min(limit, at_most)
+    return max(d for d in range(1, max(1, min(num_envs, limit)) + 1) if num_envs % d == 0)
+
+
+def resolve_num_workers(num_envs: int, num_workers: int | None = None) -> int:
+    """``num_workers`` for ``num_envs`` CPU-simulated envs, or :func:`auto_num_workers` for None.
+
+    Raises EnvError when it does not divide ``num_envs`` (every worker steps the same number of envs).
+    """
+    if num_workers is None:
+        return auto_num_workers(num_envs)
+    auto = "or leave --num-workers unset for the largest divisor of --num-envs up to the CPU count"
+    if num_workers < 1:
+        raise EnvError(f"--num-workers must be positive, got {num_workers}; pass a divisor of --num-envs, {auto}")
+    if num_envs % num_workers:
+        divisors = [d for d in range(1, num_envs + 1) if num_envs % d == 0]
+        choices = f"one of {', '.join(map(str, divisors))}" if len(divisors) <= 12 else f"a divisor of {num_envs}"
+        raise EnvError(
+            f"--num-workers {num_workers} does not divide --num-envs {num_envs} (every worker steps the same "
+            f"number of envs); pass {choices}, {auto}"
+        )
+    return num_workers
+
+
+def check_env_options(name: str, *, num_envs: int | None = None, **options: Any) -> None:
+    """Raises EnvError for an unknown task or an option its suite cannot honour (cheap: no env built);
+    given ``num_envs``, also for a ``num_workers`` that does not divide it."""
     canonical, suite = resolve_env(name)
     _refuse_unsupported(suite, options, _supported_options(canonical, suite))
+    if num_envs is not None and options.get("num_workers") is not None:
+        resolve_num_workers(num_envs, options["num_workers"])
 
 
 def make_env(
@@ -134,4 +170,5 @@ def make_env(
         episode_length=options.get("episode_length"),
         render=render,
         make_kwargs=make_kwargs,
+        num_workers=options.get("num_workers"),
     )

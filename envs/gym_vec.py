@@ -1,39 +1,38 @@
 """Any gymnasium id as a :class:`envs.base.VecEnv`, stepped in stable-baselines3 vector envs.
 
-``num_envs > 1`` runs one worker process per env (``SubprocVecEnv``); a single env steps in this
-process (``DummyVecEnv``). Actions in [-1, 1] are mapped linearly onto the env's Box. SB3 resets
-finished envs itself and hands the last observation back as ``terminal_observation``, and the
-truncation flag as ``TimeLimit.truncated``; both become the contract's ``final_obs`` and
-``time_outs``.
+The ``num_envs`` envs run in ``num_workers`` worker processes of k = num_envs / num_workers envs
+each (``num_workers`` must divide ``num_envs``; None: the largest divisor up to the CPU count, see
+:func:`envs.auto_num_workers`). With two or more workers, ``SubprocVecEnv`` runs one
+:class:`EnvGroup` per worker: an SB3 ``DummyVecEnv`` that steps that worker's k consecutive envs in
+turn, which SubprocVecEnv sees as one env. With one worker, a ``DummyVecEnv`` of all the envs
+steps in this process. Either way SB3 resets finished envs itself and hands the last observation
+back as ``terminal_observation``, and the truncation flag as ``TimeLimit.truncated``; both become
+the contract's ``final_obs`` and ``time_outs``. Env n is seeded ``seed + n`` however the envs are
+grouped, so ``num_workers`` changes the speed, never the data. Actions in [-1, 1] are mapped
+linearly onto the env's Box.
 """
 
 from __future__ import annotations
 
 import signal
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
+from envs import resolve_num_workers
 from envs.base import EpisodeTracker, VecEnv
 
 
-def _make_single(
-    env_id: str, episode_length: int | None, render: bool, make_kwargs: dict, in_worker: bool
-) -> Callable[[], gym.Env]:
+def _make_single(env_id: str, episode_length: int | None, render: bool, make_kwargs: dict) -> Callable[[], gym.Env]:
     # Resolved here, in the parent: SubprocVecEnv workers start as fresh processes (forkserver or
     # spawn) that have not run the imports registering lazily-registered ids (envs.hblike,
     # humanoid_bench); the EnvSpec carries its entry point, so they need no registry entry.
     env_spec = gym.spec(env_id)
 
     def thunk() -> gym.Env:
-        if in_worker:
-            # Ctrl-C and SIGTERM reach the whole process group; the training script catches them,
-            # writes a checkpoint and then closes the workers, so they must not die first.
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-            signal.signal(signal.SIGTERM, signal.SIG_IGN)
         kwargs = dict(make_kwargs)
         if render:
             kwargs["render_mode"] = "rgb_array"
@@ -50,6 +49,73 @@ def _make_single(
     return thunk
 
 
+def _batched(space: gym.spaces.Box, k: int) -> gym.spaces.Box:
+    """``space`` with a leading axis of ``k``."""
+    return gym.spaces.Box(np.repeat(space.low[None], k, axis=0), np.repeat(space.high[None], k, axis=0),
+                          dtype=space.dtype)
+
+
+class EnvGroup(gym.Env):
+    """k envs that a SubprocVecEnv worker steps as one: observations, actions and rewards carry a
+    leading axis of k (``observation_space``, ``action_space``; the members' own spaces are
+    ``single_observation_space`` and ``single_action_space``).
+
+    An SB3 ``DummyVecEnv`` steps the members in turn and resets each member whose episode ends,
+    recording SB3's ``terminal_observation`` and ``TimeLimit.truncated`` in that member's info. The
+    group itself never terminates or truncates; ``step``'s info holds the members' dones (bool [k])
+    under ``"member_dones"`` and their k info dicts under ``"member_infos"``.
+
+    Seeds: member j starts from ``first_seed + j`` (the group of envs n0..n0+k-1 of a vector env
+    seeded s gets first_seed = s + n0). ``reset(seed=s)`` reseeds member j with ``s * k + j``, so
+    that SubprocVecEnv's own per-worker seeds (s, s + 1, ...) also give every member a distinct seed.
+    ``spec`` is the members' (their time limit), ``render()`` renders member 0.
+    """
+
+    def __init__(self, member_fns: Sequence[Callable[[], gym.Env]], first_seed: int | None = None):
+        self.members = DummyVecEnv(list(member_fns))
+        self.k = self.members.num_envs
+        if first_seed is not None:
+            self.members.seed(first_seed)  # applied at the first reset
+        self.single_observation_space = self.members.observation_space
+        self.single_action_space = self.members.action_space
+        self.observation_space = _batched(self.single_observation_space, self.k)
+        self.action_space = _batched(self.single_action_space, self.k)
+        first = self.members.envs[0]
+        self.spec = first.spec
+        self.render_mode = first.render_mode
+        self.metadata = first.metadata
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        if seed is not None:
+            self.members.seed(seed * self.k)
+        if options:
+            self.members.set_options(options)
+        obs = self.members.reset()
+        return obs, {"member_reset_infos": list(self.members.reset_infos)}
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, bool, dict]:
+        obs, rewards, dones, infos = self.members.step(actions)
+        return obs, rewards, False, False, {"member_dones": dones, "member_infos": list(infos)}
+
+    def render(self):
+        return self.members.envs[0].render()
+
+    def close(self) -> None:
+        self.members.close()
+
+
+def _make_group(member_fns: list[Callable[[], gym.Env]], first_seed: int) -> Callable[[], EnvGroup]:
+    def thunk() -> EnvGroup:
+        # Runs in the worker process. Ctrl-C and SIGTERM reach the whole process group; the
+        # training script catches them, writes a checkpoint and then closes the workers, so they
+        # must not die first.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        return EnvGroup(member_fns, first_seed)
+
+    return thunk
+
+
 class GymVecEnv(VecEnv):
     def __init__(
         self,
@@ -60,18 +126,28 @@ class GymVecEnv(VecEnv):
         episode_length: int | None = None,
         render: bool = False,
         make_kwargs: dict | None = None,
+        num_workers: int | None = None,
     ):
-        """``make_kwargs`` go to ``gymnasium.make`` in every worker."""
-        in_worker = num_envs > 1
-        thunks = [_make_single(env_id, episode_length, render, make_kwargs or {}, in_worker) for _ in range(num_envs)]
-        self.envs = SubprocVecEnv(thunks) if in_worker else DummyVecEnv(thunks)
-        self.envs.seed(seed)  # worker i gets seed + i
+        """``make_kwargs`` go to ``gymnasium.make`` for every env; ``num_workers`` must divide
+        ``num_envs`` (None: :func:`envs.auto_num_workers`)."""
+        self.num_workers = resolve_num_workers(num_envs, num_workers)
+        self.envs_per_worker = num_envs // self.num_workers
+        thunks = [_make_single(env_id, episode_length, render, make_kwargs or {}) for _ in range(num_envs)]
+        if self.num_workers > 1:
+            k = self.envs_per_worker
+            groups = [_make_group(thunks[i * k:(i + 1) * k], seed + i * k) for i in range(self.num_workers)]
+            self.envs = SubprocVecEnv(groups)
+            obs_space = self.envs.get_attr("single_observation_space", indices=[0])[0]
+            space = self.envs.get_attr("single_action_space", indices=[0])[0]
+        else:
+            self.envs = DummyVecEnv(thunks)
+            self.envs.seed(seed)  # env n gets seed + n, as in the groups
+            obs_space, space = self.envs.observation_space, self.envs.action_space
         self.device = torch.device(device)
         self.num_envs = num_envs
-        self.num_obs = int(np.prod(self.envs.observation_space.shape))
+        self.num_obs = int(np.prod(obs_space.shape))
         self.num_critic_obs = self.num_obs
         self.asymmetric_obs = False
-        space = self.envs.action_space
         self.num_actions = int(np.prod(space.shape))
         self.action_low = torch.as_tensor(space.low, dtype=torch.float32).flatten()
         self.action_high = torch.as_tensor(space.high, dtype=torch.float32).flatten()
@@ -83,14 +159,22 @@ class GymVecEnv(VecEnv):
         return torch.as_tensor(np.asarray(array, dtype=np.float32), device=self.device)
 
     def reset(self) -> tuple[torch.Tensor, torch.Tensor]:
-        obs = self._to_torch(self.envs.reset())
+        obs = self._to_torch(self.envs.reset().reshape(self.num_envs, self.num_obs))
         self.episodes = EpisodeTracker(self.num_envs, self.device)
         return obs, obs
 
     def step(self, actions: torch.Tensor):
         unit = actions.detach().float().cpu().clamp(-1.0, 1.0)
         scaled = self.action_low + (unit + 1.0) * 0.5 * (self.action_high - self.action_low)
-        obs_np, rewards_np, dones_np, infos_list = self.envs.step(scaled.numpy())
+        if self.num_workers > 1:  # [workers, envs per worker, ...] in and out, in env order
+            obs_np, rewards_np, _, group_infos = self.envs.step(
+                scaled.numpy().reshape(self.num_workers, self.envs_per_worker, self.num_actions))
+            obs_np = obs_np.reshape(self.num_envs, self.num_obs)
+            rewards_np = rewards_np.reshape(self.num_envs)
+            dones_np = np.concatenate([info["member_dones"] for info in group_infos])
+            infos_list = [member for info in group_infos for member in info["member_infos"]]
+        else:
+            obs_np, rewards_np, dones_np, infos_list = self.envs.step(scaled.numpy())
         final_np = np.array(obs_np, dtype=np.float32, copy=True)
         time_outs_np = np.zeros(self.num_envs, dtype=bool)
         for i in np.flatnonzero(dones_np):

@@ -304,7 +304,7 @@ def test_truncation_at_1000_steps():
 
 
 def test_make_env_subproc_shapes_and_final_obs():
-    venv = envs.make_env("HBLike-H1Walk-v0", 2, 7, menagerie_path=str(standin()))
+    venv = envs.make_env("HBLike-H1Walk-v0", 2, 7, menagerie_path=str(standin()), num_workers=2)
     try:
         assert type(venv.envs).__name__ == "SubprocVecEnv"
         assert (venv.num_obs, venv.num_critic_obs, venv.num_actions) == (51, 51, 19)

@@ -97,7 +97,7 @@ def test_humanoid_bench_imported_only_for_its_ids(fake_humanoid_bench):
 def test_humanoidbench_id_in_subproc_workers(fake_humanoid_bench):
     # Worker processes start fresh: they must be able to make an id that only the parent's
     # lazy `import humanoid_bench` registered.
-    venv = envs.make_env(FAKE_ID, 2, 0)
+    venv = envs.make_env(FAKE_ID, 2, 0, num_workers=2)
     try:
         assert type(venv.envs).__name__ == "SubprocVecEnv"
         obs, _ = venv.reset()

@@ -1,0 +1,182 @@
+"""envs/gym_vec.py's worker groups: k envs per SubprocVecEnv worker change the speed, never the data."""
+
+from __future__ import annotations
+
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import envs
+from envs import EnvError, auto_num_workers, check_env_options, resolve_num_workers
+from envs.gym_vec import EnvGroup
+
+NUM_ENVS, SEED, EPISODE_LENGTH, STEPS = 4, 3, 12, 30
+# Envs 0 and 3 push hard and topple the pole within a few steps (termination); envs 1 and 2 barely
+# push and last until the 12-step limit (truncation): both kinds of end, at different steps, mixed
+# within a worker.
+ACTION_SCALE = torch.tensor([[1.0], [0.02], [0.02], [1.0]])
+
+
+def rollout(num_workers: int) -> tuple[dict[str, torch.Tensor], str]:
+    venv = envs.make_env("InvertedPendulum-v5", NUM_ENVS, SEED, episode_length=EPISODE_LENGTH,
+                         num_workers=num_workers)
+    try:
+        assert (venv.num_workers, venv.envs_per_worker) == (num_workers, NUM_ENVS // num_workers)
+        assert (venv.num_obs, venv.num_actions, venv.max_episode_length) == (4, 1, EPISODE_LENGTH)
+        assert venv.action_low.tolist() == [-3.0] and venv.action_high.tolist() == [3.0]
+        generator = torch.Generator().manual_seed(0)
+        record = {key: [] for key in ("obs", "rewards", "dones", "time_outs", "final_obs", "episode_length",
+                                      "reward_survive")}
+        obs, _ = venv.reset()
+        record["reset_obs"] = obs
+        for _ in range(STEPS):
+            actions = (torch.rand(NUM_ENVS, 1, generator=generator) * 2 - 1) * ACTION_SCALE
+            obs, rewards, dones, infos = venv.step(actions)
+            for key, value in [("obs", obs), ("rewards", rewards), ("dones", dones),
+                               ("time_outs", infos["time_outs"]), ("final_obs", infos["final_obs"]),
+                               ("episode_length", infos["episode_length"]),
+                               ("reward_survive", infos["log"]["reward_survive"])]:
+                record[key].append(value)
+        kind = type(venv.envs).__name__
+    finally:
+        venv.close()
+    return {key: value if key == "reset_obs" else torch.stack(value) for key, value in record.items()}, kind
+
+
+def test_grouped_workers_give_the_same_data_as_one_env_per_worker():
+    reference, kind = rollout(4)  # one env per worker, as before grouping
+    assert kind == "SubprocVecEnv"
+    for num_workers, expected_kind in [(2, "SubprocVecEnv"), (1, "DummyVecEnv")]:
+        data, kind = rollout(num_workers)
+        assert kind == expected_kind
+        for key, value in reference.items():
+            assert torch.equal(data[key], value), (num_workers, key)
+
+    # Env n is seeded seed + n, whatever the grouping (the old one-env-per-worker seeding).
+    for n in range(NUM_ENVS):
+        single = gym.make("InvertedPendulum-v5")
+        first_obs = single.reset(seed=SEED + n)[0]
+        single.close()
+        assert torch.equal(reference["reset_obs"][n], torch.as_tensor(first_obs, dtype=torch.float32))
+    assert len({tuple(row.tolist()) for row in reference["reset_obs"]}) == NUM_ENVS
+
+    dones, time_outs = reference["dones"], reference["time_outs"]
+    # final_obs is the observation before the automatic reset: it differs from obs exactly where done.
+    assert torch.equal((reference["final_obs"] != reference["obs"]).any(-1), dones)
+    # time outs exactly at the truncation step; every other end is a fall (reward 0, survive term 0)
+    assert torch.equal(time_outs, dones & (reference["episode_length"] == EPISODE_LENGTH))
+    falls = dones & ~time_outs
+    assert torch.all(reference["rewards"][falls] == 0) and torch.all(reference["reward_survive"][falls] == 0)
+    assert torch.all(reference["rewards"][~falls] == 1)
+    assert time_outs[:, [1, 2]].any() and not time_outs[:, [0, 3]].any()
+    assert falls[:, 0].sum() >= 2 and falls[:, 3].sum() >= 2
+    assert not torch.equal(dones[:, 0], dones[:, 3])  # the falls of the two fallers come at different steps
+
+
+class Counter(gym.Env):
+    """obs = [seed of the last seeded reset, steps since reset]; ends after ``length`` steps."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float64)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    render_mode = "rgb_array"
+
+    def __init__(self, length: int):
+        self.length, self.seeded, self.t = length, -1, 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.seeded = seed
+        self.t = 0
+        return np.array([self.seeded, self.t], dtype=np.float64), {}
+
+    def step(self, action):
+        self.t += 1
+        obs = np.array([self.seeded, self.t], dtype=np.float64)
+        return obs, float(action[0]), False, self.t == self.length, {"length": self.length}
+
+    def render(self):
+        return np.full((2, 2, 3), self.length, dtype=np.uint8)
+
+
+def test_env_group_stacks_members_and_never_ends_itself():
+    group = EnvGroup([lambda: Counter(2), lambda: Counter(3), lambda: Counter(5)], first_seed=40)
+    assert group.observation_space.shape == (3, 2) and group.action_space.shape == (3, 1)
+    assert group.single_observation_space.shape == (2,) and group.single_action_space.shape == (1,)
+    assert np.all(group.action_space.low == -1.0) and group.action_space.dtype == np.float32
+    obs, _ = group.reset()
+    assert obs.tolist() == [[40, 0], [41, 0], [42, 0]]  # member j starts from first_seed + j
+    for step in range(1, 4):
+        obs, rewards, terminated, truncated, info = group.step(np.array([[0.5], [0.25], [-1.0]], np.float32))
+        assert terminated is False and truncated is False
+        assert rewards.tolist() == [0.5, 0.25, -1.0]
+        assert info["member_dones"].tolist() == [step == 2, step == 3, False]
+        assert [member["length"] for member in info["member_infos"]] == [2, 3, 5]
+    # member 1 just hit its time limit: SB3's terminal observation and truncation flag, then a reset
+    member = info["member_infos"][1]
+    assert member["terminal_observation"].tolist() == [41, 3] and member["TimeLimit.truncated"]
+    assert obs.tolist() == [[40, 1], [41, 0], [42, 3]]
+    assert "terminal_observation" not in info["member_infos"][2]
+    obs, _ = group.reset(seed=7)  # a worker seeded 7: member j gets 7 * 3 + j
+    assert obs.tolist() == [[21, 0], [22, 0], [23, 0]]
+    assert group.render().tolist() == np.full((2, 2, 3), 2).tolist()  # member 0's frame
+    group.close()
+
+
+def test_auto_num_workers_is_the_largest_divisor_up_to_the_cpu_count(monkeypatch):
+    for cpus, num_envs, expected in [(16, 128, 16), (12, 128, 8), (16, 8, 8), (2, 4, 2), (2, 7, 1), (16, 1, 1),
+                                     (6, 18, 6), (4, 18, 3)]:
+        monkeypatch.setattr(os, "cpu_count", lambda cpus=cpus: cpus)
+        assert auto_num_workers(num_envs) == expected, (cpus, num_envs)
+        assert resolve_num_workers(num_envs) == expected
+    monkeypatch.setattr(os, "cpu_count", lambda: None)  # unknown: one worker
+    assert auto_num_workers(16) == 1
+    # the eval envs' rule: also capped by an explicit --num-workers
+    monkeypatch.setattr(os, "cpu_count", lambda: 16)
+    assert auto_num_workers(16, 6) == 4 and auto_num_workers(16, 32) == 16 and auto_num_workers(3, 2) == 1
+    # make_env applies it
+    monkeypatch.setattr(os, "cpu_count", lambda: 3)
+    venv = envs.make_env("Pendulum-v1", 4, 0)
+    try:
+        assert (venv.num_workers, venv.envs_per_worker, type(venv.envs).__name__) == (2, 2, "SubprocVecEnv")
+    finally:
+        venv.close()
+
+
+def test_a_num_workers_that_does_not_divide_num_envs_is_refused():
+    expected = ("--num-workers 3 does not divide --num-envs 8 (every worker steps the same number of envs); "
+                "pass one of 1, 2, 4, 8, or leave --num-workers unset for the largest divisor of --num-envs up "
+                "to the CPU count")
+    with pytest.raises(EnvError) as error:
+        resolve_num_workers(8, 3)
+    assert str(error.value) == expected
+    with pytest.raises(EnvError) as error:
+        envs.make_env("Pendulum-v1", 8, 0, num_workers=3)
+    assert str(error.value) == expected
+    with pytest.raises(EnvError) as error:
+        check_env_options("HBLike-H1Walk-v0", num_envs=8, num_workers=3)
+    assert str(error.value) == expected
+    check_env_options("HBLike-H1Walk-v0", num_envs=8, num_workers=4)
+    with pytest.raises(EnvError, match=r"^--num-workers 7 does not divide --num-envs 720 .*; pass a divisor of 720, "):
+        resolve_num_workers(720, 7)  # 720 has 30 divisors: too many to list
+    with pytest.raises(EnvError) as error:
+        resolve_num_workers(8, 0)
+    assert str(error.value) == ("--num-workers must be positive, got 0; pass a divisor of --num-envs, or leave "
+                                "--num-workers unset for the largest divisor of --num-envs up to the CPU count")
+
+
+def test_playground_refuses_num_workers():
+    # _refuse_unsupported is what check_env_options and make_env apply; resolving a Playground name
+    # would import MuJoCo Playground (~10 s), so the suite is named directly.
+    from envs import _refuse_unsupported, _supported_options
+
+    with pytest.raises(EnvError) as error:
+        _refuse_unsupported("playground", {"num_workers": 4}, _supported_options("T1JoystickFlatTerrain", "playground"))
+    assert str(error.value) == "--num-workers 4 is not supported by playground envs; leave it at None"
+    _refuse_unsupported("playground", {"num_workers": None}, _supported_options("T1JoystickFlatTerrain", "playground"))
+    for name in ("Pendulum-v1", "HBLike-H1Walk-v0"):
+        check_env_options(name, num_workers=2)
+

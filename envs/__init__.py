@@ -149,16 +149,19 @@ def make_env(
     simulators with a renderer); options are those of NEUTRAL_OPTIONS.
     """
     canonical, suite = resolve_env(name)
-    _refuse_unsupported(suite, options, _supported_options(canonical, suite))
+    supported = _supported_options(canonical, suite)
+    _refuse_unsupported(suite, options, supported)
     if suite == "playground":
         from envs.playground import PlaygroundVecEnv
 
-        return PlaygroundVecEnv(canonical, num_envs, seed, device, **options)
+        # the others are at their neutral values (num_workers: None), which Playground has no use for
+        playground_options = {key: value for key, value in options.items() if key in supported}
+        return PlaygroundVecEnv(canonical, num_envs, seed, device, **playground_options)
     from envs import humanoidbench
     from envs.gym_vec import GymVecEnv
 
     make_kwargs: dict[str, Any] = {}
-    if "menagerie_path" in _supported_options(canonical, suite):
+    if "menagerie_path" in supported:
         make_kwargs["menagerie_path"] = options.get("menagerie_path")
     if humanoidbench.is_humanoidbench_id(canonical):
         humanoidbench.ensure_installed(canonical)

@@ -57,7 +57,7 @@ import torch.nn.functional as F
 import tyro
 import yaml
 
-from envs import EnvError, check_env_options, make_env, resolve_env
+from envs import EnvError, auto_num_workers, check_env_options, make_env, resolve_env
 
 ALGORITHM = "fast_sac"
 HPARAMS_PATH = Path(__file__).resolve().parent / "hparams.yaml"
@@ -119,6 +119,10 @@ class Args:
     """Playground physics backend: jax (MJX) or warp (needs warp-lang)"""
     menagerie_path: str | None
     """MuJoCo Menagerie checkout for robot models (default: $MENAGERIE_PATH)"""
+    num_workers: int | None = None  # = None too: checkpoints from before this field still resume
+    """worker processes for CPU-simulated envs (gymnasium, HBLike, HumanoidBench), each stepping num_envs /
+    num_workers envs; must divide num_envs. None: the largest divisor of num_envs up to the CPU count. The
+    eval envs take the largest divisor of num_eval_envs up to both"""
 
     # --- algorithm (names shared with fast_td3.py mean the same thing there) ---
     gamma: float
@@ -256,6 +260,7 @@ def env_options_of(args: Args) -> dict:
         tuned_reward=args.tuned_reward,
         physics_impl=args.physics_impl,
         menagerie_path=args.menagerie_path,
+        num_workers=args.num_workers,
     )
 
 
@@ -297,7 +302,7 @@ def validate(args: Args) -> None:
             raise ConfigError(message)
     if args.device == "cuda" and not torch.cuda.is_available():
         raise ConfigError("--device cuda was asked for but torch sees no CUDA device; use --device cpu")
-    check_env_options(args.env, **env_options_of(args))
+    check_env_options(args.env, num_envs=args.num_envs, **env_options_of(args))
     if args.out and not args.resume:
         existing = Path(args.out)
         if (existing / "metrics.csv").exists() or any((existing / "checkpoints").glob("*.pt")):
@@ -962,9 +967,10 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     env_options = env_options_of(args)
     envs = make_env(args.env, args.num_envs, args.seed, device, **env_options)
     # Evaluation never runs on the training envs: their episodes would be cut.
-    eval_envs = make_env(
-        args.env, args.num_eval_envs, args.seed + 10_000, device, render=args.render_interval > 0, **env_options
-    )
+    # --num-workers need not divide --num-eval-envs: the eval envs take the auto rule, capped by it
+    eval_workers = None if args.num_workers is None else auto_num_workers(args.num_eval_envs, args.num_workers)
+    eval_envs = make_env(args.env, args.num_eval_envs, args.seed + 10_000, device, render=args.render_interval > 0,
+                         **{**env_options, "num_workers": eval_workers})
 
     agent = FastSAC(args, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
     buffer = ReplayBuffer(args.num_envs, args.buffer_size, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)

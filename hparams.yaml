@@ -33,6 +33,7 @@ defaults:
   tuned_reward: false
   physics_impl: jax
   menagerie_path: null
+  num_workers: null              # CPU suites' worker processes; null: the largest divisor of num_envs up to the CPU count
   # shared by the off-policy scripts
   gamma: 0.99
   obs_normalization: true

@@ -54,3 +54,11 @@ def test_every_script_gets_a_complete_config_for_each_suite():
                            ("HBLike-H1Walk-v0", "humanoidbench")):
             config = module.check_types({**module.load_layers(env, suite), "env": env}, "hparams.yaml")
             module.Args(**config)
+
+
+def test_a_config_from_before_num_workers_still_resumes():
+    # Checkpoints store the config; those written before --num-workers existed lack it.
+    for module in SCRIPTS.values():
+        config = {**module.load_layers("Pendulum-v1", "gymnasium"), "env": "Pendulum-v1"}
+        del config["num_workers"]
+        assert module.Args(**module.check_types(config, "checkpoint old.pt")).num_workers is None

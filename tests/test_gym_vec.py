@@ -180,3 +180,27 @@ def test_playground_refuses_num_workers():
     for name in ("Pendulum-v1", "HBLike-H1Walk-v0"):
         check_env_options(name, num_workers=2)
 
+
+class EnvsBuilt(Exception):
+    pass
+
+
+@pytest.mark.parametrize("script", ["fast_td3", "fast_sac", "ppo_baseline"])
+def test_scripts_give_eval_envs_the_auto_rule_capped_by_num_workers(script, monkeypatch):
+    module = __import__(script)
+    monkeypatch.setattr(os, "cpu_count", lambda: 16)
+    for flags, expected in [(["--num-workers", "4"], [(8, 4), (6, 3)]), ([], [(8, None), (6, None)])]:
+        calls = []
+
+        def make_env(name, num_envs, seed, device, render=False, calls=calls, **options):
+            calls.append((num_envs, options["num_workers"]))
+            if len(calls) == 2:  # training and eval envs asked for: no need to build or train
+                raise EnvsBuilt
+            return None
+
+        monkeypatch.setattr(module, "make_env", make_env)
+        args, _ = module.parse_args(["--env", "Pendulum-v1", "--device", "cpu", "--num-envs", "8",
+                                     "--num-eval-envs", "6", *flags])
+        with pytest.raises(EnvsBuilt):
+            module.train(args)
+        assert calls == expected, flags

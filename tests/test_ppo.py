@@ -317,6 +317,7 @@ def run_bad(argv, capsys):
         (["--gae-lambda", "1.5"], "--gae-lambda must be in [0, 1], got 1.5"),
         (["--max-wall-time-s", "-1"], "--max-wall-time-s must be >= 0 (0: no limit), got -1.0"),
         (["--domain-randomization"], "--domain-randomization True is not supported by gymnasium envs"),
+        (["--num-workers", "3"], "--num-workers 3 does not divide --num-envs 4 (every worker steps the same number"),
     ],
 )
 def test_impossible_values_stop_before_anything_is_written(tmp_path, capsys, extra, message):

@@ -934,6 +934,19 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     with signals_caught(signal.SIGTERM, signal.SIGINT) as stop_signal:
         # The loop ends only where done_training is decided, so its last iteration evaluates.
         done_training = counters["env_steps"] >= args.total_steps or budget_spent(counters["wall_time_s"])
+        # A stop signal during the final evaluation leaves a step_*.pt with the training done, so the
+        # loop below never runs on resume: run (and log) that evaluation here, training no further.
+        # final.pt's was logged already. Cut short again, it stays owed (the step_*.pt below).
+        if done_training and checkpoint is not None and Path(args.resume).name != "final.pt":
+            record = bool(args.render_interval)
+            eval_return, eval_length, frames = evaluate(agent, eval_envs, record, stop_signal)
+            if not stop_signal:
+                env_steps = counters["env_steps"]
+                if frames:
+                    write_video(run_dir / f"eval_{env_steps}.mp4", frames, fps=50)
+                row = {"env_steps": env_steps, "iteration": counters["iteration"],
+                       "wall_time_s": counters["wall_time_s"], "eval_return": eval_return, "eval_length": eval_length}
+                logger.log(row)
         while not done_training and not stop_signal:
             iteration_start = time.perf_counter()
             eval_time = 0.0  # wall_time_s leaves evaluations out: their cost depends on eval_interval

@@ -1,9 +1,12 @@
 """What all three scripts share about stopping and resuming: SIGTERM writes a checkpoint to resume
 from, --max-wall-time-s stops with a final evaluation and holds across resumes, a resume from an
 earlier checkpoint drops the metrics rows (and TensorBoard events) past it, and a stop signal cuts
-an evaluation short so that a preempted run checkpoints within its grace period."""
+an evaluation short so that a preempted run checkpoints within its grace period (a final evaluation
+cut short runs again on resume)."""
 
 import csv
+import math
+import signal
 from pathlib import Path
 
 import pytest
@@ -67,6 +70,37 @@ def test_a_stop_signal_cuts_an_evaluation_short(monkeypatch, module, tiny, per_i
     module.evaluate(agent, *policy, envs, False, [15])  # SIGTERM has arrived
     assert len(steps) == 1
     envs.close()
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_a_final_evaluation_cut_short_runs_on_resume(tmp_path, monkeypatch, module, tiny, per_iteration):
+    """SIGTERM during the final evaluation: the run checkpoints with its training done; the resume
+    trains no further but evaluates, logs that row once and writes final.pt."""
+    out = tmp_path / "run"
+    evaluate = module.evaluate
+
+    def stopped_during(*args):  # the last argument is the run's stop-signal list
+        args[-1].append(signal.SIGTERM)
+        return evaluate(*args)
+
+    monkeypatch.setattr(module, "evaluate", stopped_during)  # --eval-interval 0: only the final one
+    module.main(["--env", "Pendulum-v1", "--total-steps", str(4 * per_iteration), "--out", str(out),
+                 "--log-interval", "2", "--eval-interval", "0", *tiny])
+    stopped = out / "checkpoints" / f"step_{4 * per_iteration}.pt"
+    assert stopped.exists() and not (out / "checkpoints" / "final.pt").exists()
+    monkeypatch.setattr(module, "evaluate", evaluate)
+
+    module.main(["--resume", str(stopped)])
+    final = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
+    assert final["iteration"] == torch.load(stopped, weights_only=False)["counters"]["iteration"] == 4
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert int(rows[-1]["env_steps"]) == 4 * per_iteration and math.isfinite(float(rows[-1]["eval_return"]))
+    assert [row for row in rows if math.isfinite(float(row["eval_return"] or "nan"))] == rows[-1:]
+    # final.pt's final evaluation is logged already: resuming it evaluates no more
+    module.main(["--resume", str(out / "checkpoints" / "final.pt")])
+    with open(out / "metrics.csv") as f:
+        assert list(csv.DictReader(f)) == rows
 
 
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)

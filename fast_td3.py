@@ -377,9 +377,13 @@ class EnsembleLinear(nn.Module):
         # x: [batch, in] (shared by all members) or [members, batch, in] -> [members, batch, out].
         # A shared input is broadcast explicitly: given a 2-D input that needs gradients (the actor
         # update's actions), matmul folds the members into one transposed mm and copies its output.
+        # The bias is added after bmm rather than through baddbmm: compiled, the add fuses into the
+        # ReLU that follows, while baddbmm first copies the broadcast bias into its output (one
+        # [members, batch, out] copy per layer; an H200 profile of the critic update shows 8 such
+        # elementwise kernels, one per layer of critic and target, 16% of its device time).
         if x.dim() == 2:
             x = x.expand(self.weight.shape[0], *x.shape)
-        return torch.baddbmm(self.bias, x, self.weight)
+        return torch.bmm(x, self.weight) + self.bias
 
 
 class DistributionalTwinCritic(nn.Module):

@@ -443,15 +443,22 @@ class EnsembleLinear(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # x: [batch, in] (shared by all members) or [members, batch, in] -> [members, batch, out].
+        weight = self.weight
+        # Rows of an odd width (T1's critic input is 180 + 23 = 203) are not 16-byte aligned in bf16,
+        # and cuBLAS then picks a pre-Hopper kernel (an H200 profile: cutlass_75_*, 2 calls, 23% of
+        # the critic update for a tenth of its arithmetic). Zero-padding the input and the weight to
+        # a multiple of 8 adds exact zeros to every sum; the parameter keeps its shape.
+        pad = -weight.shape[1] % 8
+        if pad:
+            x = nn.functional.pad(x, (0, pad))
+            weight = nn.functional.pad(weight, (0, 0, 0, pad))
         # A shared input is broadcast explicitly: given a 2-D input that needs gradients (the actor
         # update's actions), matmul folds the members into one transposed mm and copies its output.
         # The bias is added after bmm rather than through baddbmm: compiled, the add fuses into the
-        # ReLU that follows, while baddbmm first copies the broadcast bias into its output (one
-        # [members, batch, out] copy per layer; an H200 profile of the critic update shows 8 such
-        # elementwise kernels, one per layer of critic and target, 16% of its device time).
+        # ReLU that follows, while baddbmm first copies the broadcast bias into its output.
         if x.dim() == 2:
-            x = x.expand(self.weight.shape[0], *x.shape)
-        return torch.bmm(x, self.weight) + self.bias
+            x = x.expand(weight.shape[0], *x.shape)
+        return torch.bmm(x, weight) + self.bias
 
 
 class DistributionalTwinCritic(nn.Module):

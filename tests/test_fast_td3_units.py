@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+import fast_sac
 import fast_td3
 from fast_td3 import ExplorationNoise, ReplayBuffer, RunningNorm, project_distribution
 
@@ -240,15 +241,21 @@ def test_cdq_target_uses_the_critic_with_the_smaller_value(monkeypatch):
     torch.testing.assert_close(captured["probs"][:, 2], torch.full((8,), 0.5), atol=1e-4, rtol=0)
 
 
+@pytest.mark.parametrize("module", [fast_td3, fast_sac], ids=["fast_td3", "fast_sac"])
+@pytest.mark.parametrize("in_features", [5, 8])  # 5 goes through the zero padding to 8, 8 does not
 @pytest.mark.parametrize("shared", [True, False])
-def test_ensemble_linear_is_independent_linear_layers(shared):
+def test_ensemble_linear_is_independent_linear_layers(module, in_features, shared):
     torch.manual_seed(0)
-    layer = fast_td3.EnsembleLinear(3, 5, 4)
-    x = torch.randn(7, 5, requires_grad=True) if shared else torch.randn(3, 7, 5, requires_grad=True)
+    layer = module.EnsembleLinear(3, in_features, 4)
+    x = torch.randn(*(() if shared else (3,)), 7, in_features, requires_grad=True)
     out = layer(x)
+    assert out.shape == (3, 7, 4) and layer.weight.shape == (3, in_features, 4)
     members = [x if shared else x[m] for m in range(3)]
     reference = torch.stack([members[m] @ layer.weight[m] + layer.bias[m, 0] for m in range(3)])
     torch.testing.assert_close(out, reference)
-    (grad_out,) = torch.autograd.grad(out.square().sum(), x)
-    (grad_ref,) = torch.autograd.grad(reference.square().sum(), x)
-    torch.testing.assert_close(grad_out, grad_ref)
+    params = (x, layer.weight, layer.bias)
+    grads = torch.autograd.grad(out.square().sum(), params)
+    reference_grads = torch.autograd.grad(reference.square().sum(), params)
+    for grad, reference_grad in zip(grads, reference_grads):
+        assert grad.shape == reference_grad.shape
+        torch.testing.assert_close(grad, reference_grad)

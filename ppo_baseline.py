@@ -918,19 +918,26 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     # SIGTERM (a cluster's preemption, `timeout`) or Ctrl-C ends the iteration in flight, then the
     # run writes a checkpoint to resume from and stops cleanly.
     with signals_caught(signal.SIGTERM, signal.SIGINT) as stop_signal:
+
+        def evaluate_now(record: bool) -> tuple[float, float]:
+            """Mean eval return and length (NaN when a stop signal cut the evaluation short: a partial
+            evaluation is no evaluation), writing the episode's video when recorded."""
+            eval_return, eval_length, frames = evaluate(agent, policy, eval_envs, record, stop_signal)
+            if stop_signal:
+                return float("nan"), float("nan")
+            if frames:
+                write_video(run_dir / f"eval_{counters['iteration'] * steps_per_iteration}.mp4", frames, fps=50)
+            return eval_return, eval_length
+
         # The loop ends only where done_training is decided, so its last iteration evaluates.
         done_training = counters["iteration"] >= total_iterations or budget_spent(counters["wall_time_s"])
         # A stop signal during the final evaluation leaves a step_*.pt with the training done, so the
         # loop below never runs on resume: run (and log) that evaluation here, training no further.
         # final.pt's was logged already. Cut short again, it stays owed (the step_*.pt below).
         if done_training and checkpoint is not None and Path(args.resume).name != "final.pt":
-            record = bool(args.render_interval)
-            eval_return, eval_length, frames = evaluate(agent, policy, eval_envs, record, stop_signal)
+            eval_return, eval_length = evaluate_now(bool(args.render_interval))
             if not stop_signal:
-                env_steps = counters["iteration"] * steps_per_iteration
-                if frames:
-                    write_video(run_dir / f"eval_{env_steps}.mp4", frames, fps=50)
-                row = {"env_steps": env_steps, "iteration": counters["iteration"],
+                row = {"env_steps": counters["iteration"] * steps_per_iteration, "iteration": counters["iteration"],
                        "wall_time_s": counters["wall_time_s"], "eval_return": eval_return, "eval_length": eval_length}
                 logger.log(row)
         while not done_training and not stop_signal:
@@ -979,12 +986,7 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
             if args.eval_interval and iteration % args.eval_interval == 0 or done_training:
                 record = bool(args.render_interval) and (iteration % args.render_interval == 0 or done_training)
                 eval_start = time.perf_counter()
-                eval_return, eval_length, frames = evaluate(agent, policy, eval_envs, record, stop_signal)
-                if stop_signal:  # cut short: a partial evaluation is no evaluation
-                    eval_return, eval_length, frames = float("nan"), float("nan"), []
-                last_eval = (eval_return, eval_length)
-                if frames:
-                    write_video(run_dir / f"eval_{iteration * steps_per_iteration}.mp4", frames, fps=50)
+                last_eval = evaluate_now(record)
                 eval_time = time.perf_counter() - eval_start
             if args.log_interval and iteration % args.log_interval == 0 or done_training or (
                 args.eval_interval and iteration % args.eval_interval == 0

@@ -44,9 +44,23 @@ def _make_single(env_id: str, episode_length: int | None, render: bool, make_kwa
                 f"{env_id} has a {type(env.action_space).__name__} action space; "
                 "these algorithms need a continuous (Box) one"
             )
-        return gym.wrappers.FlattenObservation(env)
+        return _FrameOrReason(gym.wrappers.FlattenObservation(env))
 
     return thunk
+
+
+class _FrameOrReason(gym.Wrapper):
+    """Adds ``frame_or_reason()``: ``render()``'s frame, or the one-line reason it failed. A render
+    that raised inside a SubprocVecEnv worker would end that worker, and renderers fail for reasons
+    known only when they first draw (gymnasium's classic-control envs need pygame, MuJoCo's need an
+    OpenGL context), so the failure comes back as a value and becomes the contract's
+    NotImplementedError in the training process."""
+
+    def frame_or_reason(self) -> np.ndarray | str | None:
+        try:
+            return self.env.render()
+        except Exception as error:  # any renderer failure: the run goes on without video
+            return f"{type(error).__name__}: {error}"
 
 
 def _batched(space: gym.spaces.Box, k: int) -> gym.spaces.Box:
@@ -99,6 +113,9 @@ class EnvGroup(gym.Env):
 
     def render(self):
         return self.members.envs[0].render()
+
+    def frame_or_reason(self) -> np.ndarray | str | None:
+        return self.members.env_method("frame_or_reason", indices=[0])[0]
 
     def close(self) -> None:
         self.members.close()
@@ -201,7 +218,9 @@ class GymVecEnv(VecEnv):
         return obs, rewards, dones, infos
 
     def render(self) -> np.ndarray:
-        frame = self.envs.env_method("render", indices=[0])[0]
+        frame = self.envs.env_method("frame_or_reason", indices=[0])[0]
+        if isinstance(frame, str):
+            raise NotImplementedError(frame)
         if frame is None:
             raise NotImplementedError("this env was made without render_mode='rgb_array'")
         return np.asarray(frame, dtype=np.uint8)

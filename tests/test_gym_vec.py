@@ -11,7 +11,7 @@ import torch
 
 import envs
 from envs import EnvError, auto_num_workers, check_env_options, resolve_num_workers
-from envs.gym_vec import EnvGroup
+from envs.gym_vec import EnvGroup, GymVecEnv
 
 NUM_ENVS, SEED, EPISODE_LENGTH, STEPS = 4, 3, 12, 30
 # Envs 0 and 3 push hard and topple the pole within a few steps (termination); envs 1 and 2 barely
@@ -142,6 +142,32 @@ def test_auto_num_workers_is_the_largest_divisor_up_to_the_cpu_count(monkeypatch
     venv = envs.make_env("Pendulum-v1", 4, 0)
     try:
         assert (venv.num_workers, venv.envs_per_worker, type(venv.envs).__name__) == (2, 2, "SubprocVecEnv")
+    finally:
+        venv.close()
+
+
+@pytest.mark.parametrize("num_workers", [1, 2])
+def test_a_renderer_that_fails_gives_its_reason_and_the_envs_go_on(num_workers):
+    # Pendulum draws with pygame, which the project does not install: what this process's own
+    # Pendulum gives (a frame, or the error) is what the vector env's env 0 must give, in a worker too
+    reference = gym.make("Pendulum-v1", render_mode="rgb_array")
+    reference.reset(seed=0)
+    try:
+        expected = reference.render()
+    except Exception as error:
+        expected = f"{type(error).__name__}: {error}"
+    reference.close()
+    venv = GymVecEnv("Pendulum-v1", 2, 0, render=True, num_workers=num_workers)
+    try:
+        venv.reset()
+        if isinstance(expected, str):
+            with pytest.raises(NotImplementedError) as raised:
+                venv.render()
+            assert str(raised.value) == expected
+        else:
+            assert venv.render().shape == expected.shape
+        obs, *_ = venv.step(torch.zeros(2, 1))  # every worker still answers
+        assert obs.shape == (2, 3)
     finally:
         venv.close()
 

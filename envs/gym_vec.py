@@ -60,7 +60,8 @@ class _FrameOrReason(gym.Wrapper):
         try:
             return self.env.render()
         except Exception as error:  # any renderer failure: the run goes on without video
-            return f"{type(error).__name__}: {error}"
+            first_line = next(iter(str(error).splitlines()), "")
+            return f"{type(error).__name__}: {first_line}"
 
 
 def _batched(space: gym.spaces.Box, k: int) -> gym.spaces.Box:

@@ -155,7 +155,7 @@ def test_a_renderer_that_fails_gives_its_reason_and_the_envs_go_on(num_workers):
     try:
         expected = reference.render()
     except Exception as error:
-        expected = f"{type(error).__name__}: {error}"
+        expected = f"{type(error).__name__}: {str(error).splitlines()[0]}"
     reference.close()
     venv = GymVecEnv("Pendulum-v1", 2, 0, render=True, num_workers=num_workers)
     try:

@@ -61,7 +61,9 @@ class _FrameOrReason(gym.Wrapper):
             return self.env.render()
         except Exception as error:  # any renderer failure: the run goes on without video
             first_line = next(iter(str(error).splitlines()), "")
-            return f"{type(error).__name__}: {first_line}"
+            reason = f"{type(error).__name__}: {first_line}"
+            # MuJoCo without a display: a headless backend may still work (chosen at import)
+            return f"{reason} (try MUJOCO_GL=egl)" if "OpenGL" in first_line else reason
 
 
 def _batched(space: gym.spaces.Box, k: int) -> gym.spaces.Box:

@@ -7,6 +7,9 @@ a wrong gain, range or reward formula in envs/hblike fails a test instead of bei
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -351,3 +354,26 @@ def test_make_env_subproc_time_outs():
         assert infos["episode_length"].tolist() == [10, 10]
     finally:
         venv.close()
+
+
+def test_a_mujoco_env_without_a_display_names_the_headless_backend():
+    # MuJoCo picks its OpenGL backend at import: glfw with no display cannot draw, in a fresh process
+    script = (
+        "import torch, envs\n"
+        "venv = envs.make_env('HBLike-H1Walk-v0', 2, 0, 'cpu', render=True, num_workers=2)\n"
+        "venv.reset()\n"
+        "try:\n"
+        "    venv.render()\n"
+        "except NotImplementedError as error:\n"
+        "    print('REASON', error)\n"
+        "print('OBS', tuple(venv.step(torch.zeros(2, venv.num_actions))[0].shape))\n"
+        "venv.close()\n"
+    )
+    environment = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    environment.update(MUJOCO_GL="glfw", MENAGERIE_PATH=str(standin()))
+    result = subprocess.run([sys.executable, "-c", script], env=environment, capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    reasons = [line for line in result.stdout.splitlines() if line.startswith("REASON")]
+    assert len(reasons) == 1 and "OpenGL" in reasons[0] and reasons[0].endswith("(try MUJOCO_GL=egl)"), result.stdout
+    assert "OBS (2, 51)" in result.stdout  # the worker that failed to draw still steps

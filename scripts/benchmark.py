@@ -6,7 +6,8 @@ For each num_envs it times (warm-up first, so every compile is outside the numbe
 repeats): the env step with random actions, bare physics (``mjx.step`` x substeps on the same
 model and batch; Playground tasks only), policy inference, replay insert, replay sample, critic
 update, actor update and whole iterations (env step + insert + num_updates critic updates + the
-actor updates), with the task's hyperparameters from hparams.yaml (override them as with
+actor updates; on CUDA also with a CUDA-graph step mark before every compiled call, and next to
+the sum of the pieces timed alone), with the task's hyperparameters from hparams.yaml (override them as with
 fast_td3.py, after ``--``). Torch-only pieces are timed with CUDA events; pieces that involve JAX
 with a host clock around a device synchronisation, because JAX runs on its own streams.
 
@@ -215,8 +216,10 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
     results["critic_update"] = time_torch(critic_step, device, repeats, warmup=5)
     results["actor_update"] = time_torch(actor_step, device, repeats, warmup=5)
 
-    def iteration():
+    def iteration(mark_every_call: bool):
         with torch.no_grad():
+            if on_cuda and mark_every_call:
+                torch.compiler.cudagraph_mark_step_begin()
             actions = policy(agent.normalize(state["obs"], state["critic_obs"])[0])
         next_obs, rewards, dones, infos = envs.step(actions)
         buffer.extend(state["obs"], state["critic_obs"], actions, rewards, dones, infos["time_outs"],
@@ -228,10 +231,19 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
                 torch.compiler.cudagraph_mark_step_begin()
             update_critic(batch)
             if (update + 1) % args.policy_frequency == 0:
+                if on_cuda and mark_every_call:
+                    torch.compiler.cudagraph_mark_step_begin()
                 update_actor(batch)
             agent.soft_update(actor_too=False)
 
-    results["iteration"] = time_host(iteration, device, repeats, warmup=3)
+    # As training runs it: one CUDA-graph step per critic update, the actor update and the next
+    # policy call inside it. Then with a step of their own each, to see whether sharing one costs.
+    results["iteration"] = time_host(lambda: iteration(False), device, repeats, warmup=3)
+    results["iteration_marked"] = time_host(lambda: iteration(True), device, repeats, warmup=3)
+    # what the iteration would cost if its pieces cost what they cost alone
+    pieces_sum = (results["env_step"] + results["policy"] + results["replay_insert"]
+                  + args.num_updates * (results["replay_sample"] + results["critic_update"])
+                  + args.num_updates // args.policy_frequency * results["actor_update"])
     profiles = {"critic_update": profile_update(critic_step, device, results["critic_update"]),
                 "actor_update": profile_update(actor_step, device, results["actor_update"])} if profile else None
 
@@ -260,11 +272,12 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
     updates_floor = args.num_updates * floors["critic_update"] + (
         args.num_updates // args.policy_frequency) * floors["actor_update"]
     floors["iteration"] = (results["bare_physics"] or results["env_step"]) + updates_floor
+    floors["iteration_marked"] = floors["iteration"]
     envs.close()
     return {
         "env": args.env, "num_envs": args.num_envs, "batch_size": args.batch_size, "device": str(device),
         "card": torch.cuda.get_device_name(device) if on_cuda else "cpu", "substeps": substeps,
-        "seconds": results, "floor_seconds": floors, "ceilings": ceilings,
+        "seconds": results, "floor_seconds": floors, "pieces_sum_seconds": pieces_sum, "ceilings": ceilings,
         "env_steps_per_s": args.num_envs / results["env_step"],
         "iterations_per_s": 1.0 / results["iteration"],
         "training_env_steps_per_s": args.num_envs / results["iteration"], "profile": profiles,
@@ -281,6 +294,7 @@ def table(report: dict) -> str:
         ratio = f"{seconds / floor:8.2f}" if floor else f"{'':>8}"
         floor_ms = f"{floor * 1e3:10.3f}" if floor else f"{'':>10}"
         lines.append(f"{name:<15}{seconds * 1e3:10.3f}{floor_ms}{ratio}")
+    lines.append(f"sum of the iteration's pieces timed alone {report['pieces_sum_seconds'] * 1e3:.3f} ms")
     lines.append(f"env-steps/s (env only) {report['env_steps_per_s']:,.0f}; "
                  f"iterations/s {report['iterations_per_s']:.1f} "
                  f"({report['training_env_steps_per_s']:,.0f} env-steps/s while training)")

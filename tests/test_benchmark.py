@@ -4,6 +4,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+import pytest
+
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "benchmark.py"
 
 
@@ -19,13 +21,20 @@ def test_benchmark_smoke_on_cpu(tmp_path):
     out = tmp_path / "bench.json"
     reports = benchmark.main(["--env", "Pendulum-v1", "--num-envs", "2", "--repeats", "2", "--out", str(out), "--",
                               "--device", "cpu", "--batch-size", "16", "--buffer-size", "50",
-                              "--actor-hidden-dims", "8", "--critic-hidden-dims", "8", "--num-atoms", "5"])
+                              "--actor-hidden-dims", "8", "--critic-hidden-dims", "8", "--num-atoms", "5",
+                              "--num-updates", "4", "--policy-frequency", "2"])
     assert json.loads(out.read_text()) == reports
     report = reports[0]
     assert report["num_envs"] == 2 and report["card"] == "cpu"
-    pieces = ("env_step", "policy", "replay_insert", "replay_sample", "critic_update", "actor_update", "iteration")
+    pieces = ("env_step", "policy", "replay_insert", "replay_sample", "critic_update", "actor_update", "iteration",
+              "iteration_marked")
+    seconds = report["seconds"]
     for piece in pieces:
-        assert report["seconds"][piece] > 0
+        assert seconds[piece] > 0
+    # 4 critic updates per iteration, an actor update after every 2nd
+    alone = (seconds["env_step"] + seconds["policy"] + seconds["replay_insert"]
+             + 4 * (seconds["replay_sample"] + seconds["critic_update"]) + 2 * seconds["actor_update"])
+    assert report["pieces_sum_seconds"] == pytest.approx(alone)
     assert report["seconds"]["bare_physics"] is None  # not a Playground task
     # the floor of the critic update follows the layer sizes: (3+1) x 8 + 8 x 5 multiply-adds per critic
     critic_forward = 2 * 2 * (4 * 8 + 8 * 5)

@@ -15,10 +15,11 @@ Floors: arithmetic at the card's bf16 matmul rate measured here, memory traffic 
 device-to-device copy bandwidth measured here, and the bare physics for the env step. It prints a
 table and writes JSON. On CPU it runs at tiny sizes (the test suite's smoke test).
 
-With ``--profile`` it then runs torch.profiler over a few critic and, apart, actor updates, called as
-they are timed, and reports per update the kernels (ops on CPU) with the most self device time, the
-kernel count, and device-busy time against the measured wall time (the rest is launch overhead and
-idle gaps): printed after the main table and put in the JSON under "profile".
+With ``--profile`` it then runs torch.profiler over a few critic updates, actor updates and whole
+iterations, each apart and called as they are timed, and reports per call the kernels (ops on
+CPU) with the most self device time, the kernel count, and device-busy time against the measured
+wall time (the rest is launch overhead and idle gaps): printed after the main table and put in
+the JSON under "profile".
 """
 
 from __future__ import annotations
@@ -244,8 +245,13 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
     pieces_sum = (results["env_step"] + results["policy"] + results["replay_insert"]
                   + args.num_updates * (results["replay_sample"] + results["critic_update"])
                   + args.num_updates // args.policy_frequency * results["actor_update"])
-    profiles = {"critic_update": profile_update(critic_step, device, results["critic_update"]),
-                "actor_update": profile_update(actor_step, device, results["actor_update"])} if profile else None
+    # a whole iteration too: device-busy time against its wall time shows how much of the gap over
+    # the pieces' sum is the device waiting for the host
+    profiles = None
+    if profile:
+        profiles = {"critic_update": profile_update(critic_step, device, results["critic_update"]),
+                    "actor_update": profile_update(actor_step, device, results["actor_update"]),
+                    "iteration": profile_update(lambda: iteration(False), device, results["iteration"])}
 
     # --- floors ---
     ceilings = measure_ceilings(device)
@@ -329,7 +335,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--num-envs", type=int, nargs="+", default=[1024])
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--out", type=Path, default=None, help="JSON file for the reports")
-    parser.add_argument("--profile", action="store_true", help="profile the critic and actor updates too")
+    parser.add_argument("--profile", action="store_true", help="profile critic and actor updates and iterations too")
     options = parser.parse_args(argv)
     reports = []
     for num_envs in options.num_envs:

@@ -52,7 +52,7 @@ def test_benchmark_profile_on_cpu(tmp_path, capsys):
                               "--buffer-size", "50", "--actor-hidden-dims", "8", "--critic-hidden-dims", "8",
                               "--num-atoms", "5"])
     profile = json.loads(out.read_text())[0]["profile"]
-    assert profile == reports[0]["profile"] and set(profile) == {"critic_update", "actor_update"}
+    assert profile == reports[0]["profile"] and set(profile) == {"critic_update", "actor_update", "iteration"}
     for summary in profile.values():
         assert summary["kernels"] and summary["distinct_kernels"] >= len(summary["kernels"])
         assert summary["wall_ms"] > 0 and summary["busy_ms"] > 0 and summary["launches"] > 0

@@ -462,6 +462,13 @@ class ReplayBuffer:
     def __init__(self, num_envs, capacity, num_obs, num_critic_obs, num_actions, device):
         self.num_envs, self.capacity, self.device = num_envs, capacity, torch.device(device)
         shape = (num_envs, capacity)
+        # float32 obs, critic obs, next ones, actions and reward, and two bool flags per transition
+        needed = num_envs * capacity * (4 * (2 * (num_obs + num_critic_obs) + num_actions + 1) + 2)
+        if self.device.type == "cuda" and needed > (free := torch.cuda.mem_get_info(self.device)[0]):
+            raise ConfigError(
+                f"the replay buffer ({num_envs} envs x {capacity} steps) needs {needed / 2**30:.1f} GiB but "
+                f"{self.device} has {free / 2**30:.1f} GiB free; lower --buffer-size to at most "
+                f"{int(capacity * free / needed)} or use fewer --num-envs")
         self.obs = torch.zeros(*shape, num_obs, device=device)
         self.critic_obs = torch.zeros(*shape, num_critic_obs, device=device)
         self.next_obs = torch.zeros(*shape, num_obs, device=device)

@@ -82,6 +82,20 @@ def make_buffer(num_envs, capacity, rewards, dones, time_outs):
     return buffer
 
 
+@pytest.mark.parametrize("module", [fast_td3, fast_sac])
+def test_a_replay_buffer_too_big_for_the_gpu_stops_with_the_fix(module, monkeypatch):
+    # bytes per transition counted from the tensors of a small CPU buffer, not from the formula
+    small = module.ReplayBuffer(4, 8, num_obs=85, num_critic_obs=180, num_actions=23, device="cpu")
+    per_transition = sum(t.nbytes for t in vars(small).values() if torch.is_tensor(t)) / (4 * 8)
+    needed, free = 4096 * 10240 * per_transition, 60 * 2**30
+    monkeypatch.setattr(torch.cuda, "mem_get_info", lambda device=None: (free, 80 * 2**30))
+    with pytest.raises(module.ConfigError) as error:  # before any CUDA allocation (none exists here)
+        module.ReplayBuffer(4096, 10240, num_obs=85, num_critic_obs=180, num_actions=23, device="cuda")
+    assert str(error.value) == (
+        f"the replay buffer (4096 envs x 10240 steps) needs {needed / 2**30:.1f} GiB but cuda has 60.0 GiB "
+        f"free; lower --buffer-size to at most {int(10240 * free / needed)} or use fewer --num-envs")
+
+
 def reference_n_step(rewards, dones, time_outs, start, n, gamma):
     total, k = 0.0, 0
     for k in range(n):

@@ -338,7 +338,11 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
     checkpoint = None
     if known.resume:
         checkpoint = load_checkpoint(known.resume)
-        base = dict(checkpoint["config"])
+        # A checkpoint from an older version of this file may lack fields added since: they take
+        # hparams.yaml's values for its env. Renamed or removed ones are refused by check_types.
+        saved = dict(checkpoint["config"])
+        canonical, suite = resolve_env(saved.get("env", ""))
+        base = check_types({**load_layers(canonical, suite), **saved}, f"checkpoint {known.resume}")
         base["resume"] = known.resume
     elif known.env:
         canonical, suite = resolve_env(known.env)
@@ -352,8 +356,8 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
         args.env = resolve_env(args.env)[0]
     if checkpoint is not None:
         for key in FIXED_ON_RESUME:
-            saved = checkpoint["config"][key]
-            if getattr(args, key) != (tuple(saved) if isinstance(saved, list) else saved):
+            saved = base[key]  # the checkpoint's (hparams.yaml's where an older checkpoint lacks it)
+            if getattr(args, key) != saved:
                 raise ConfigError(f"--{key.replace('_', '-')} cannot change on resume (the checkpoint has "
                                   f"{saved}); start a new run instead")
     validate(args)

@@ -232,8 +232,7 @@ def check_types(config: dict, source: str) -> dict:
             config[key] = tuple(value)
     missing = [f.name for f in dataclasses.fields(Args) if f.name not in config and f.default is dataclasses.MISSING]
     if missing:
-        raise ConfigError(f"{source}: no value for {missing}; "
-                          + ("add them to hparams.yaml" if source == HPARAMS_PATH.name else "pass them as flags"))
+        raise ConfigError(f"{source}: no value for {missing}; add them to hparams.yaml")
     return config
 
 
@@ -317,8 +316,11 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
     checkpoint = None
     if known.resume:
         checkpoint = load_checkpoint(known.resume)
-        # a checkpoint from another version of this file may lack or rename fields
-        base = check_types(dict(checkpoint["config"]), f"checkpoint {known.resume}")
+        # A checkpoint from an older version of this file may lack fields added since: they take
+        # hparams.yaml's values for its env. Renamed or removed ones are refused by check_types.
+        saved = dict(checkpoint["config"])
+        canonical, suite = resolve_env(saved.get("env", ""))
+        base = check_types({**load_layers(canonical, suite), **saved}, f"checkpoint {known.resume}")
         base["resume"] = known.resume
     elif known.env:
         canonical, suite = resolve_env(known.env)

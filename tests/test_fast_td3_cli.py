@@ -46,6 +46,12 @@ def test_run_writes_metrics_and_checkpoint_then_resumes(tmp_path):
     # the buffer refills for learning_starts iterations, then updates continue
     assert resumed["counters"]["updates"] == final["counters"]["updates"] + 2 * (100 - 10)
 
+    # a checkpoint written before a field existed resumes with hparams.yaml's value for its env
+    del final["config"]["batch_size"]
+    torch.save(final, tmp_path / "older.pt")
+    args, _ = fast_td3.parse_args(["--resume", str(tmp_path / "older.pt")])
+    assert args.batch_size == 256 and args.buffer_size == 500  # hparams.yaml's for Pendulum-v1; the checkpoint's
+
 
 def test_cli_entry_point_runs_as_a_script(tmp_path):
     out = tmp_path / "script_run"

@@ -287,6 +287,12 @@ def test_run_writes_metrics_and_checkpoint_then_resumes(tmp_path, monkeypatch):
     assert resumed["config"]["num_steps_per_env"] == 16  # the checkpoint's config, not hparams.yaml's
     assert resumed["agent"]["modules"]["obs_norm.count"].item() == 480  # the normaliser was restored
 
+    # a checkpoint written before a field existed resumes with hparams.yaml's value for its env
+    del final["config"]["num_epochs"]
+    torch.save(final, tmp_path / "older.pt")
+    args, _ = ppo_baseline.parse_args(["--resume", str(tmp_path / "older.pt")])
+    assert args.num_epochs == 10 and args.num_minibatches == 2  # hparams.yaml for Pendulum-v1; the checkpoint
+
 
 def test_cli_entry_point_runs_as_a_script(tmp_path):
     out = tmp_path / "script_run"

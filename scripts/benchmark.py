@@ -7,8 +7,8 @@ repeats): the env step with random actions, bare physics (``mjx.step`` x substep
 model and batch; Playground tasks only), policy inference, replay insert, replay sample, critic
 update, actor update and whole iterations (env step + insert + num_updates critic updates + the
 actor updates; on CUDA also with a CUDA-graph step mark before every compiled call, and next to
-the sum of the pieces timed alone), with the task's hyperparameters from hparams.yaml (override them as with
-fast_td3.py, after ``--``). Torch-only pieces are timed with CUDA events; pieces that involve JAX
+the sum of the pieces timed alone), with the task's hyperparameters from hparams.yaml (override
+them as with fast_td3.py, after ``--``). Torch-only pieces are timed with CUDA events; pieces that involve JAX
 with a host clock around a device synchronisation, because JAX runs on its own streams.
 
 Floors: arithmetic at the card's bf16 matmul rate measured here, memory traffic at the

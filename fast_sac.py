@@ -95,6 +95,12 @@ class Args:
     """iterations between evaluations of the deterministic policy tanh(mean) (0: only at the end)"""
     save_interval: int
     """iterations between checkpoints (one is always written at the end)"""
+    save_buffer: Literal["on_stop", "always", "never"]
+    """also write the replay buffer (<checkpoint>.buffer, only the newest kept) so that --resume
+    continues from the same data: on_stop for the checkpoint a stop signal leaves (preemption,
+    `timeout`, Ctrl-C), always for periodic ones too (each write is buffer_size x num_envs
+    transitions: GiBs). Resumed with an empty buffer, a trained policy can collapse for a while
+    (README, Known problems)"""
     render_interval: int
     """iterations between MP4 videos of an evaluation episode (0: none)"""
     compile: Literal["auto", "on", "off"]
@@ -322,6 +328,17 @@ def load_checkpoint(path: str | Path) -> dict:
         raise ConfigError(f"cannot read checkpoint {path}: {error}; pass a file written by fast_sac.py") from None
     if not isinstance(checkpoint, dict) or checkpoint.get("algorithm") != ALGORITHM:
         raise ConfigError(f"{path} is not a fast_sac.py checkpoint; pass a file from <run>/checkpoints/")
+    buffer_path = Path(path).with_suffix(".buffer")
+    if buffer_path.exists():  # mapped, not read: train() copies it into the buffer it allocates
+        try:
+            replay = torch.load(buffer_path, map_location="cpu", weights_only=True, mmap=True)
+        except Exception as error:
+            raise ConfigError(f"cannot read replay buffer {buffer_path}: {error}; "
+                              "delete it to resume with an empty buffer") from None
+        if not isinstance(replay, dict) or not {"steps_written", *ReplayBuffer.FIELDS} <= set(replay):
+            raise ConfigError(f"{buffer_path} is not a fast_sac.py replay buffer; "
+                              "delete it to resume with an empty buffer")
+        checkpoint["replay_buffer"] = replay
     return checkpoint
 
 
@@ -562,6 +579,29 @@ class ReplayBuffer:
         self.next_obs[:, slot] = next_obs
         self.next_critic_obs[:, slot] = next_critic_obs
         self.steps_written += 1
+
+    FIELDS = ("obs", "critic_obs", "next_obs", "next_critic_obs", "actions", "rewards", "dones", "terminations")
+
+    def state_dict(self) -> dict:
+        """The written steps of every env, copied to the host (a slice of the ring would save it whole)."""
+        filled = min(self.steps_written, self.capacity)
+        return {"steps_written": self.steps_written, **{k: getattr(self, k)[:, :filled].cpu() for k in self.FIELDS}}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Refills from state_dict(); ValueError when its shapes are not this buffer's."""
+        filled = min(state["steps_written"], self.capacity)
+        for key in self.FIELDS:
+            expected = (self.num_envs, filled, *getattr(self, key).shape[2:])
+            if tuple(state[key].shape) != expected:
+                raise ValueError(f"its {key} has shape {tuple(state[key].shape)}, this run's {expected}")
+        for key in self.FIELDS:
+            getattr(self, key)[:, :filled].copy_(state[key])
+        self.steps_written = state["steps_written"]
+        if filled:
+            # The envs restart on resume: each env's last stored step ends its episode there, as a
+            # truncation (it bootstraps from its stored next observation), so no n-step window runs
+            # on into the next episode.
+            self.dones[:, (self.steps_written - 1) % self.capacity] = True
 
     def sample(self, batch_size: int, num_steps: int, gamma: float) -> dict[str, torch.Tensor]:
         oldest = max(0, self.steps_written - self.capacity)
@@ -889,10 +929,9 @@ class MetricsLogger:
 
 
 def save_checkpoint(path: Path, agent: FastSAC, args: Args, counters: dict) -> None:
-    """Everything needed to resume except the replay buffer (gigabytes on the GPU: a resumed run
-    refills it for learning_starts iterations) and per-env state (envs restart on resume). Written
-    to a temporary file, then renamed, so a crash mid-write never leaves a truncated checkpoint
-    behind."""
+    """Everything needed to resume except the replay buffer (gigabytes: save_replay_buffer writes it
+    on its own) and per-env state (envs restart on resume). Written to a temporary file, then
+    renamed, so a crash mid-write never leaves a truncated checkpoint behind."""
     state = {
         "algorithm": ALGORITHM,
         "config": dataclasses.asdict(args),
@@ -909,6 +948,17 @@ def save_checkpoint(path: Path, agent: FastSAC, args: Args, counters: dict) -> N
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
     os.replace(tmp, path)
+
+
+def save_replay_buffer(checkpoint_path: Path, buffer: ReplayBuffer) -> None:
+    """Writes <checkpoint>.buffer (temporary file, then rename) and deletes older ones: each is GiBs."""
+    path = checkpoint_path.with_suffix(".buffer")
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(buffer.state_dict(), tmp)
+    os.replace(tmp, path)
+    for older in path.parent.glob("*.buffer"):
+        if older != path:
+            older.unlink()
 
 
 @contextlib.contextmanager
@@ -1001,6 +1051,14 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
         agent.load_full_state(checkpoint["agent"])
         counters.update(checkpoint["counters"])
         restore_rng(checkpoint["rng"])
+        if "replay_buffer" in checkpoint:
+            try:
+                buffer.load_state_dict(checkpoint.pop("replay_buffer"))
+                print(f"replay buffer restored: {buffer.steps_written} steps of each of {args.num_envs} envs")
+            except ValueError as error:
+                print(f"replay buffer not restored ({error}): it refills from empty")
+        else:
+            print("no replay buffer beside the checkpoint: it refills from empty (see --save-buffer)")
     total_iterations = max(1, args.total_steps // args.num_envs)
 
     # --- speed switches, applied once the functions exist ---
@@ -1039,10 +1097,15 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     row: dict[str, float] = {}
     last_eval = (float("nan"), float("nan"))
     interval_start, interval_iterations = time.perf_counter(), 0
-    first_update_iteration = counters["iteration"] + max(args.learning_starts, args.num_steps)
+    # a restored replay buffer counts towards learning_starts
+    collect_first = max(args.learning_starts, args.num_steps) - buffer.steps_written
+    first_update_iteration = counters["iteration"] + max(0, collect_first)
 
-    def checkpoint_now(name: str) -> None:
-        save_checkpoint(run_dir / "checkpoints" / name, agent, args, dict(counters))
+    def checkpoint_now(name: str, on_stop: bool = False) -> None:
+        path = run_dir / "checkpoints" / name
+        save_checkpoint(path, agent, args, dict(counters))
+        if args.save_buffer == "always" or (on_stop and args.save_buffer == "on_stop"):
+            save_replay_buffer(path, buffer)
 
     def budget_spent(seconds: float) -> bool:
         return bool(args.max_wall_time_s) and seconds >= args.max_wall_time_s
@@ -1144,7 +1207,7 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
                 checkpoint_now(f"step_{iteration * args.num_envs}.pt")
         if stop_signal:
             name = f"step_{counters['iteration'] * args.num_envs}.pt"
-            checkpoint_now(name)
+            checkpoint_now(name, on_stop=True)
             print(f"stopped by {signal.Signals(stop_signal[0]).name}; continue with --resume "
                   f"{run_dir / 'checkpoints' / name}")
         else:

@@ -36,6 +36,7 @@ defaults:
   num_workers: null              # CPU suites' worker processes; null: the largest divisor of num_envs up to the CPU count
   # shared by the off-policy scripts
   gamma: 0.99
+  save_buffer: on_stop           # the replay buffer beside the checkpoint a stop signal leaves
   obs_normalization: true
   fast_td3:
     batch_size: 32768

@@ -139,13 +139,35 @@ def test_corrupt_checkpoint_is_refused_and_left_alone(tmp_path, capsys):
 
 def test_resume_refuses_a_different_architecture_and_accepts_more_envs(tmp_path, capsys):
     out = tmp_path / "run"
-    fast_td3.main(["--env", "Pendulum-v1", "--total-steps", "100", "--out", str(out), *TINY])
+    fast_td3.main(["--env", "Pendulum-v1", "--total-steps", "100", "--out", str(out), "--save-buffer", "always",
+                   *TINY])
     checkpoint = str(out / "checkpoints" / "final.pt")
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["final.buffer", "final.pt"]
     text = run_bad(["--resume", checkpoint, "--critic-hidden-dims", "32"], capsys)
     assert text == ("fast_td3.py: error: --critic-hidden-dims cannot change on resume (the checkpoint has [16]); "
                     "start a new run instead")
-    row = fast_td3.main(["--resume", checkpoint, "--num-envs", "4", "--total-steps", "200"])
+    row = fast_td3.main(["--resume", checkpoint, "--num-envs", "4", "--total-steps", "200", "--save-buffer", "never"])
     assert row["env_steps"] == 200 and row["iteration"] == 75  # 50 iterations of 2 envs, then 25 of 4
+    assert ("replay buffer not restored (its obs has shape (2, 50, 3), this run's (4, 50, 3)): it refills from empty"
+            in capsys.readouterr().out)
+
+
+def test_corrupt_replay_buffer_is_refused_and_left_alone(tmp_path, capsys):
+    out = tmp_path / "run"
+    fast_td3.main(["--env", "Pendulum-v1", "--total-steps", "40", "--out", str(out), *TINY])
+    checkpoints = out / "checkpoints"
+    metrics = (out / "metrics.csv").read_text()
+    bad = checkpoints / "final.buffer"
+    bad.write_bytes(b"truncated")
+    text = run_bad(["--resume", str(checkpoints / "final.pt"), "--total-steps", "80"], capsys)
+    assert text.startswith(f"fast_td3.py: error: cannot read replay buffer {bad}:")
+    assert text.endswith("delete it to resume with an empty buffer")
+    torch.save({"weights": 1}, bad)
+    text = run_bad(["--resume", str(checkpoints / "final.pt"), "--total-steps", "80"], capsys)
+    assert text == (f"fast_td3.py: error: {bad} is not a fast_td3.py replay buffer; "
+                    "delete it to resume with an empty buffer")
+    assert (out / "metrics.csv").read_text() == metrics
+    assert sorted(p.name for p in checkpoints.iterdir()) == ["final.buffer", "final.pt"]
 
 
 def test_missing_env_says_what_to_pass(capsys):

@@ -139,6 +139,56 @@ def test_replay_ring_wraps_and_samples_only_live_windows():
     assert batch["obs"].shape == (2000, 1) and batch["actions"].shape == (2000, 1)
 
 
+@pytest.mark.parametrize("module", [fast_td3, fast_sac])
+@pytest.mark.parametrize("written", [6, 13])  # the ring not yet full, and wrapped
+def test_a_saved_replay_buffer_resumes_with_its_episodes_cut_at_the_stop(module, written, tmp_path):
+    capacity, n, gamma, new_steps = 8, 3, 0.5, 3
+    rewards = [float(t) for t in range(written)] + [100.0 + t for t in range(new_steps)]
+    dones = [t in (2, 11) for t in range(written + new_steps)]  # terminations before the stop
+
+    def extend(buffer, t):
+        step = lambda v, dtype=torch.float32: torch.full((2,), v, dtype=dtype)
+        obs = step(float(t)).unsqueeze(1)
+        buffer.extend(obs, obs, obs, step(rewards[t]), step(dones[t], torch.bool), step(False, torch.bool),
+                      obs + 0.5, obs + 0.5)
+
+    before = module.ReplayBuffer(2, capacity, num_obs=1, num_critic_obs=1, num_actions=1, device="cpu")
+    for t in range(written):
+        extend(before, t)
+    torch.save(before.state_dict(), tmp_path / "step.buffer")
+    after = module.ReplayBuffer(2, capacity, num_obs=1, num_critic_obs=1, num_actions=1, device="cpu")
+    after.load_state_dict(torch.load(tmp_path / "step.buffer", weights_only=True, mmap=True))
+    assert after.steps_written == written
+    last_slot = (written - 1) % capacity
+    for key in module.ReplayBuffer.FIELDS:
+        restored, saved = getattr(after, key).clone(), getattr(before, key)
+        if key == "dones":  # the stop ends each env's episode at its last stored step
+            assert restored[:, last_slot].all()
+            restored[:, last_slot] = saved[:, last_slot]
+        assert torch.equal(restored, saved), key
+    assert not after.terminations[:, last_slot].any()  # as a truncation: it bootstraps
+
+    for t in range(written, written + new_steps):  # the resumed run's envs start new episodes
+        extend(after, t)
+    cut = [d or t == written - 1 for t, d in enumerate(dones)]
+    time_outs = [t == written - 1 for t in range(len(dones))]
+    torch.manual_seed(0)
+    batch = after.sample(4000, n, gamma)
+    starts = batch["obs"][:, 0].long().tolist()
+    total = written + new_steps
+    assert set(starts) == set(range(max(0, total - capacity), total - n + 1))
+    for i, start in enumerate(starts):
+        ret, boot, disc, next_obs = reference_n_step(rewards, cut, time_outs, start, n, gamma)
+        assert batch["rewards"][i].item() == pytest.approx(ret, rel=1e-6)
+        assert (batch["bootstrap"][i].item(), batch["next_obs"][i, 0].item()) == (boot, next_obs)
+        assert batch["discount"][i].item() == pytest.approx(disc, rel=1e-6)
+
+    other = module.ReplayBuffer(3, capacity, num_obs=1, num_critic_obs=1, num_actions=1, device="cpu")
+    with pytest.raises(ValueError, match=rf"its obs has shape \(2, {min(written, capacity)}, 1\), this run's "
+                                         rf"\(3, {min(written, capacity)}, 1\)"):
+        other.load_state_dict(before.state_dict())
+
+
 def test_running_norm_matches_numpy():
     rng = np.random.default_rng(0)
     norm = RunningNorm(4)

@@ -104,9 +104,10 @@ def test_a_final_evaluation_cut_short_runs_on_resume(tmp_path, monkeypatch, modu
 
 
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
-def test_sigterm_writes_a_checkpoint_that_resumes(tmp_path, preempt, module, tiny, per_iteration):
+def test_sigterm_writes_a_checkpoint_that_resumes(tmp_path, capsys, preempt, module, tiny, per_iteration):
     """SIGTERM to the whole process group (as `timeout` and clusters send it): the run stops after
-    the iteration in flight, with its SubprocVecEnv workers still alive for a clean close."""
+    the iteration in flight, with its SubprocVecEnv workers still alive for a clean close. The
+    off-policy scripts write their replay buffer beside that checkpoint, and resume updating at once."""
     out = tmp_path / "run"
     stdout = preempt(REPO / f"{module.__name__}.py", ["--env", "Pendulum-v1", "--total-steps", "10000000",
                                                       "--log-interval", "2", "--eval-interval", "0", *tiny], out)
@@ -117,10 +118,18 @@ def test_sigterm_writes_a_checkpoint_that_resumes(tmp_path, preempt, module, tin
     assert per_iteration * stopped["iteration"] == int(checkpoints[0].stem.removeprefix("step_"))
     assert per_iteration * stopped["iteration"] >= env_steps_column(out / "metrics.csv")[-1]
 
+    stopped_buffer = checkpoints[0].with_suffix(".buffer")
+    assert stopped_buffer.exists() == (module is not ppo_baseline)
+    capsys.readouterr()
+
     module.main(["--resume", str(checkpoints[0]), "--total-steps", str(per_iteration * (stopped["iteration"] + 3))])
     resumed = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
     assert resumed["iteration"] == stopped["iteration"] + 3
     assert resumed["wall_time_s"] > stopped["wall_time_s"]
+    if module is not ppo_baseline:
+        assert f"replay buffer restored: {stopped['iteration']} steps of each of 2 envs" in capsys.readouterr().out
+        # learning_starts (10) is long past: every one of the 3 iterations updates (--num-updates 1)
+        assert resumed["updates"] == stopped["updates"] + 3
 
 
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)

@@ -279,11 +279,15 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
         args.num_updates // args.policy_frequency) * floors["actor_update"]
     floors["iteration"] = (results["bare_physics"] or results["env_step"]) + updates_floor
     floors["iteration_marked"] = floors["iteration"]
+    # The throughput issue's own yardstick: the iteration against the env step as measured (the
+    # task's own work on top of physics included) plus the update floors; target <= 1.5.
+    env_step_and_update_floors = results["env_step"] + updates_floor
     envs.close()
     return {
         "env": args.env, "num_envs": args.num_envs, "batch_size": args.batch_size, "device": str(device),
         "card": torch.cuda.get_device_name(device) if on_cuda else "cpu", "substeps": substeps,
         "seconds": results, "floor_seconds": floors, "pieces_sum_seconds": pieces_sum, "ceilings": ceilings,
+        "env_step_and_update_floors_seconds": env_step_and_update_floors,
         "env_steps_per_s": args.num_envs / results["env_step"],
         "iterations_per_s": 1.0 / results["iteration"],
         "training_env_steps_per_s": args.num_envs / results["iteration"], "profile": profiles,
@@ -301,6 +305,9 @@ def table(report: dict) -> str:
         floor_ms = f"{floor * 1e3:10.3f}" if floor else f"{'':>10}"
         lines.append(f"{name:<15}{seconds * 1e3:10.3f}{floor_ms}{ratio}")
     lines.append(f"sum of the iteration's pieces timed alone {report['pieces_sum_seconds'] * 1e3:.3f} ms")
+    yardstick = report["env_step_and_update_floors_seconds"]
+    lines.append(f"iteration against env step + update floors ({yardstick * 1e3:.3f} ms): "
+                 f"{report['seconds']['iteration'] / yardstick:.2f}x")
     lines.append(f"env-steps/s (env only) {report['env_steps_per_s']:,.0f}; "
                  f"iterations/s {report['iterations_per_s']:.1f} "
                  f"({report['training_env_steps_per_s']:,.0f} env-steps/s while training)")

@@ -42,6 +42,10 @@ def test_benchmark_smoke_on_cpu(tmp_path):
     expected_flops = 16 * (actor_forward + 4 * critic_forward)
     assert abs(report["floor_seconds"]["critic_update"] * report["ceilings"]["bf16_flops"] - expected_flops) < 1e-3
     assert report["iterations_per_s"] > 0
+    # the throughput issue's yardstick: the env step as measured plus 4 critic and 2 actor update floors
+    floors = report["floor_seconds"]
+    assert report["env_step_and_update_floors_seconds"] == pytest.approx(
+        seconds["env_step"] + 4 * floors["critic_update"] + 2 * floors["actor_update"])
 
 
 def test_benchmark_profile_on_cpu(tmp_path, capsys):

@@ -850,12 +850,13 @@ def save_checkpoint(path: Path, agent: FastTD3, args: Args, counters: dict) -> N
 
 
 def save_replay_buffer(checkpoint_path: Path, buffer: ReplayBuffer) -> None:
-    """Writes <checkpoint>.buffer (temporary file, then rename) and deletes older ones: each is GiBs."""
+    """Writes <checkpoint>.buffer (temporary file, then rename) and deletes older ones, and any write
+    a kill cut short: each is GiBs."""
     path = checkpoint_path.with_suffix(".buffer")
     tmp = path.with_name(path.name + ".tmp")
     torch.save(buffer.state_dict(), tmp)
     os.replace(tmp, path)
-    for older in path.parent.glob("*.buffer"):
+    for older in [*path.parent.glob("*.buffer"), *path.parent.glob("*.buffer.tmp")]:
         if older != path:
             older.unlink()
 

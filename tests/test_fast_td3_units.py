@@ -189,6 +189,17 @@ def test_a_saved_replay_buffer_resumes_with_its_episodes_cut_at_the_stop(module,
         other.load_state_dict(before.state_dict())
 
 
+@pytest.mark.parametrize("module", [fast_td3, fast_sac])
+def test_only_the_newest_replay_buffer_file_is_kept(module, tmp_path):
+    buffer = module.ReplayBuffer(2, 8, num_obs=1, num_critic_obs=1, num_actions=1, device="cpu")
+    (tmp_path / "step_2.pt").write_bytes(b"a checkpoint")
+    (tmp_path / "step_2.buffer").write_bytes(b"an older buffer")
+    (tmp_path / "step_3.buffer.tmp").write_bytes(b"a write cut short by a kill")
+    module.save_replay_buffer(tmp_path / "step_4.pt", buffer)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["step_2.pt", "step_4.buffer"]
+    assert torch.load(tmp_path / "step_4.buffer", weights_only=True)["steps_written"] == 0
+
+
 def test_running_norm_matches_numpy():
     rng = np.random.default_rng(0)
     norm = RunningNorm(4)

@@ -335,7 +335,9 @@ def load_checkpoint(path: str | Path) -> dict:
         except Exception as error:
             raise ConfigError(f"cannot read replay buffer {buffer_path}: {error}; "
                               "delete it to resume with an empty buffer") from None
-        if not isinstance(replay, dict) or not {"steps_written", *ReplayBuffer.FIELDS} <= set(replay):
+        if not (isinstance(replay, dict) and replay.get("algorithm") == ALGORITHM
+                and isinstance(replay.get("steps_written"), int) and replay["steps_written"] >= 0
+                and all(torch.is_tensor(replay.get(key)) for key in ReplayBuffer.FIELDS)):
             raise ConfigError(f"{buffer_path} is not a fast_sac.py replay buffer; "
                               "delete it to resume with an empty buffer")
         checkpoint["replay_buffer"] = replay
@@ -583,19 +585,30 @@ class ReplayBuffer:
     FIELDS = ("obs", "critic_obs", "next_obs", "next_critic_obs", "actions", "rewards", "dones", "terminations")
 
     def state_dict(self) -> dict:
-        """The written steps of every env, copied to the host (a slice of the ring would save it whole)."""
+        """The written steps of every env, copied to the host one env at a time: each env's written
+        slots are contiguous, while all envs' together are not and would need a device copy as
+        large as the buffer's filled part."""
         filled = min(self.steps_written, self.capacity)
-        return {"steps_written": self.steps_written, **{k: getattr(self, k)[:, :filled].cpu() for k in self.FIELDS}}
+        state: dict = {"steps_written": self.steps_written}
+        for key in self.FIELDS:
+            ring = getattr(self, key)
+            state[key] = torch.empty((self.num_envs, filled, *ring.shape[2:]), dtype=ring.dtype)
+            for env in range(self.num_envs):
+                state[key][env].copy_(ring[env, :filled])
+        return state
 
     def load_state_dict(self, state: dict) -> None:
-        """Refills from state_dict(); ValueError when its shapes are not this buffer's."""
+        """Refills from state_dict(), one env at a time (as it was saved); ValueError when its shapes
+        are not this buffer's."""
         filled = min(state["steps_written"], self.capacity)
         for key in self.FIELDS:
             expected = (self.num_envs, filled, *getattr(self, key).shape[2:])
             if tuple(state[key].shape) != expected:
                 raise ValueError(f"its {key} has shape {tuple(state[key].shape)}, this run's {expected}")
         for key in self.FIELDS:
-            getattr(self, key)[:, :filled].copy_(state[key])
+            ring = getattr(self, key)
+            for env in range(self.num_envs):
+                ring[env, :filled].copy_(state[key][env])
         self.steps_written = state["steps_written"]
         if filled:
             # The envs restart on resume: each env's last stored step ends its episode there, as a
@@ -955,7 +968,7 @@ def save_replay_buffer(checkpoint_path: Path, buffer: ReplayBuffer) -> None:
     a kill cut short: each is GiBs."""
     path = checkpoint_path.with_suffix(".buffer")
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(buffer.state_dict(), tmp)
+    torch.save({"algorithm": ALGORITHM, **buffer.state_dict()}, tmp)
     os.replace(tmp, path)
     for older in [*path.parent.glob("*.buffer"), *path.parent.glob("*.buffer.tmp")]:
         if older != path:
@@ -1102,11 +1115,19 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     collect_first = max(args.learning_starts, args.num_steps) - buffer.steps_written
     first_update_iteration = counters["iteration"] + max(0, collect_first)
 
+    written: dict[str, bool] = {}  # checkpoints this process wrote: name -> with its buffer
+
     def checkpoint_now(name: str, on_stop: bool = False) -> None:
+        with_buffer = args.save_buffer == "always" or (on_stop and args.save_buffer == "on_stop")
+        if name in written and (written[name] or not with_buffer):
+            return  # the same state is on disk already (a stop right after a periodic save)
         path = run_dir / "checkpoints" / name
+        # a buffer under this name from an abandoned branch of the run must not pair with it
+        path.with_suffix(".buffer").unlink(missing_ok=True)
         save_checkpoint(path, agent, args, dict(counters))
-        if args.save_buffer == "always" or (on_stop and args.save_buffer == "on_stop"):
+        if with_buffer:
             save_replay_buffer(path, buffer)
+        written[name] = with_buffer
 
     def budget_spent(seconds: float) -> bool:
         return bool(args.max_wall_time_s) and seconds >= args.max_wall_time_s

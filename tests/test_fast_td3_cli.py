@@ -150,6 +150,8 @@ def test_resume_refuses_a_different_architecture_and_accepts_more_envs(tmp_path,
     assert row["env_steps"] == 200 and row["iteration"] == 75  # 50 iterations of 2 envs, then 25 of 4
     assert ("replay buffer not restored (its obs has shape (2, 50, 3), this run's (4, 50, 3)): it refills from empty"
             in capsys.readouterr().out)
+    # final.pt was written again without a buffer: the 2-env one must not pair with it any more
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["final.pt"]
 
 
 def test_corrupt_replay_buffer_is_refused_and_left_alone(tmp_path, capsys):

@@ -155,7 +155,10 @@ def test_a_saved_replay_buffer_resumes_with_its_episodes_cut_at_the_stop(module,
     before = module.ReplayBuffer(2, capacity, num_obs=1, num_critic_obs=1, num_actions=1, device="cpu")
     for t in range(written):
         extend(before, t)
-    torch.save(before.state_dict(), tmp_path / "step.buffer")
+    state = before.state_dict()
+    # copies of the written slots only, not views of the rings (torch.save would write a view's whole ring)
+    assert all(state[key].untyped_storage().nbytes() == state[key].nbytes for key in module.ReplayBuffer.FIELDS)
+    torch.save(state, tmp_path / "step.buffer")
     after = module.ReplayBuffer(2, capacity, num_obs=1, num_critic_obs=1, num_actions=1, device="cpu")
     after.load_state_dict(torch.load(tmp_path / "step.buffer", weights_only=True, mmap=True))
     assert after.steps_written == written

@@ -103,6 +103,28 @@ def test_a_final_evaluation_cut_short_runs_on_resume(tmp_path, monkeypatch, modu
         assert list(csv.DictReader(f)) == rows
 
 
+@pytest.mark.parametrize("save_buffer", ["always", "on_stop"])
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS[:2])
+def test_a_stop_on_a_periodic_save_writes_the_buffer_once(tmp_path, monkeypatch, module, tiny, per_iteration,
+                                                          save_buffer):
+    out = tmp_path / "run"
+    evaluate, save_replay_buffer = module.evaluate, module.save_replay_buffer
+    buffers_written = []
+
+    def stopped_during(*args):  # the last argument is the run's stop-signal list
+        args[-1].append(signal.SIGTERM)
+        return evaluate(*args)
+
+    monkeypatch.setattr(module, "evaluate", stopped_during)  # the evaluation at iteration 4
+    monkeypatch.setattr(module, "save_replay_buffer", lambda *a: (buffers_written.append(a[0].name),
+                                                                  save_replay_buffer(*a)))
+    module.main(["--env", "Pendulum-v1", "--total-steps", "10000", "--out", str(out), "--log-interval", "2",
+                 "--eval-interval", "4", "--save-interval", "4", "--save-buffer", save_buffer, *tiny])
+    name = f"step_{4 * per_iteration}"
+    assert buffers_written == [f"{name}.pt"]
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [f"{name}.buffer", f"{name}.pt"]
+
+
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
 def test_sigterm_writes_a_checkpoint_that_resumes(tmp_path, capsys, preempt, module, tiny, per_iteration):
     """SIGTERM to the whole process group (as `timeout` and clusters send it): the run stops after

@@ -100,7 +100,7 @@ class Args:
     continues from the same data: on_stop for the checkpoint a stop signal leaves (preemption,
     `timeout`, Ctrl-C), always for periodic ones too (each write is buffer_size x num_envs
     transitions: GiBs). Resumed with an empty buffer, a trained policy can collapse for a while
-    (README, Known problems)"""
+    (README, Run directory)"""
     render_interval: int
     """iterations between MP4 videos of an evaluation episode (0: none)"""
     compile: Literal["auto", "on", "off"]

@@ -1115,19 +1115,13 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     collect_first = max(args.learning_starts, args.num_steps) - buffer.steps_written
     first_update_iteration = counters["iteration"] + max(0, collect_first)
 
-    written: dict[str, bool] = {}  # checkpoints this process wrote: name -> with its buffer
-
     def checkpoint_now(name: str, on_stop: bool = False) -> None:
-        with_buffer = args.save_buffer == "always" or (on_stop and args.save_buffer == "on_stop")
-        if name in written and (written[name] or not with_buffer):
-            return  # the same state is on disk already (a stop right after a periodic save)
         path = run_dir / "checkpoints" / name
         # a buffer under this name from an abandoned branch of the run must not pair with it
         path.with_suffix(".buffer").unlink(missing_ok=True)
         save_checkpoint(path, agent, args, dict(counters))
-        if with_buffer:
+        if args.save_buffer == "always" or (on_stop and args.save_buffer == "on_stop"):
             save_replay_buffer(path, buffer)
-        written[name] = with_buffer
 
     def budget_spent(seconds: float) -> bool:
         return bool(args.max_wall_time_s) and seconds >= args.max_wall_time_s
@@ -1225,7 +1219,8 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
                 episode_return_sum.zero_(), episode_length_sum.zero_(), episode_count.zero_()
                 interval_start, interval_iterations = time.perf_counter(), 0
             counters["wall_time_s"] += time.perf_counter() - iteration_start - eval_time
-            if args.save_interval and iteration % args.save_interval == 0 and not done_training:
+            # a stop signal's own checkpoint (below) is this one: written once, with its buffer
+            if args.save_interval and iteration % args.save_interval == 0 and not (done_training or stop_signal):
                 checkpoint_now(f"step_{iteration * args.num_envs}.pt")
         if stop_signal:
             name = f"step_{counters['iteration'] * args.num_envs}.pt"

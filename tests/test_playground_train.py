@@ -1,11 +1,17 @@
-"""The project's main job, fast_td3.py on T1JoystickRough, for a handful of iterations on CPU."""
+"""The project's main job, fast_td3.py on T1JoystickRough, for a handful of iterations on CPU, and
+the report's baseline, ppo_baseline.py, on the same task. Both use the same env shapes (2 envs,
+6-step episodes), so the second test's envs come from JAX's compilation cache (tests/conftest.py;
+--dist loadfile keeps this file on one worker)."""
 
 import csv
 from pathlib import Path
 
 import pytest
+import torch
 
 import fast_td3
+import ppo_baseline
+from envs.playground import PlaygroundVecEnv
 
 MENAGERIE_STANDIN = Path(__file__).resolve().parents[2] / "shared" / "menagerie-standin"
 
@@ -30,3 +36,33 @@ def test_fast_td3_trains_on_t1_joystick_rough(tmp_path):
     assert row["critic_loss"] == row["critic_loss"] and row["actor_loss"] == row["actor_loss"]  # not NaN
     assert any(key.startswith("env/reward/") for key in rows[-1])  # Playground's reward terms logged
     assert (out / "checkpoints" / "final.pt").exists()
+
+
+def test_ppo_trains_on_t1_joystick_rough_with_the_privileged_critic(tmp_path):
+    if not (MENAGERIE_STANDIN / "booster_t1").is_dir():
+        pytest.fail(f"the Menagerie stand-in is missing at {MENAGERIE_STANDIN}")
+    out = tmp_path / "run"
+    row = ppo_baseline.main([
+        "--env", "T1JoystickRough", "--device", "cpu", "--menagerie-path", str(MENAGERIE_STANDIN),
+        "--num-envs", "2", "--num-eval-envs", "2", "--total-steps", "24", "--episode-length", "6",
+        "--num-steps-per-env", "4", "--num-minibatches", "2", "--num-epochs", "1",
+        "--actor-hidden-dims", "16", "--critic-hidden-dims", "16", "--eval-interval", "1",
+        "--log-interval", "1", "--out", str(out),
+    ])
+    config = (out / "config.yaml").read_text()
+    # the suite's gamma and Brax PPO settings, with the T1/G1 joystick overrides of hparams.yaml
+    assert "gamma: 0.97" in config and "clip_coef: 0.2" in config and "ent_coef: 0.005" in config
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["env_steps"]) for r in rows] == [8, 16, 24] and row["iteration"] == 3
+    assert row["eval_length"] == 6  # the evaluation ran whole 6-step episodes on its own envs
+    assert all(float(r["policy_loss"]) == float(r["policy_loss"]) for r in rows)  # not NaN
+    assert all(float(r["value_loss"]) == float(r["value_loss"]) for r in rows)
+    assert any(key.startswith("env/reward/") for key in rows[-1])
+    # The actor reads Playground's "state", the critic its "privileged_state": sizes from the raw env.
+    sizes = PlaygroundVecEnv("T1JoystickRoughTerrain", 1, seed=0,
+                             menagerie_path=MENAGERIE_STANDIN).playground_env.observation_size
+    modules = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["agent"]["modules"]
+    assert modules["actor.net.0.weight"].shape[1] == sizes["state"][0]
+    assert modules["critic.net.0.weight"].shape[1] == sizes["privileged_state"][0]
+    assert sizes["state"][0] != sizes["privileged_state"][0]

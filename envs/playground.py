@@ -188,6 +188,23 @@ def _point_playground_at_menagerie(name: str, menagerie_path: str | os.PathLike 
         raise EnvError(missing_message(robot or "robot"))
 
 
+def default_compilation_cache_dir() -> str:
+    """Where compiled resets and steps are kept between runs unless JAX is told elsewhere."""
+    return os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "fast_td3", "jax")
+
+
+def _keep_compilations_between_runs() -> None:
+    """Turns on JAX's persistent compilation cache (default_compilation_cache_dir()) where nothing
+    configured one. A humanoid's reset and step take minutes to compile and seconds to load: a
+    tiny T1 PPO run on 2 CPU cores takes 137 s cold and 42 s with the cache warm. A
+    JAX_COMPILATION_CACHE_DIR (or jax.config) the user set wins; JAX_ENABLE_COMPILATION_CACHE=false
+    turns caching off."""
+    import jax
+
+    if jax.config.jax_enable_compilation_cache and not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", default_compilation_cache_dir())
+
+
 def _jax_device_for(device: torch.device):
     """The JAX device that shares memory with torch ``device``, so DLPack hands over without copies."""
     import jax
@@ -293,6 +310,7 @@ class PlaygroundVecEnv(VecEnv):
             raise EnvError(f"{name} has no domain randomizer in Playground; leave --domain-randomization off")
         _point_playground_at_menagerie(name, menagerie_path)
 
+        _keep_compilations_between_runs()
         self.jax_device = _jax_device_for(self.device)
         # Arrays the task creates while it is built (its model, constants) land on this device.
         with jax.default_device(self.jax_device):

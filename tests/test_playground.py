@@ -182,6 +182,44 @@ def test_render_with_egl_in_a_fresh_process():
     assert "FRAME" in result.stdout or "NO-RENDERER" in result.stdout, result.stdout
 
 
+def _build_and_step_cartpole(tmp_path, **environment) -> subprocess.CompletedProcess:
+    """A fresh process (this one's JAX cache is the test session's) builds and steps CartpoleBalance
+    and prints where JAX keeps compilations; entries are written however fast they compiled."""
+    script = (
+        "import jax, torch\n"
+        "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)\n"
+        "from envs.playground import PlaygroundVecEnv\n"
+        "env = PlaygroundVecEnv('CartpoleBalance', 2, seed=0)\n"
+        "env.reset()\n"
+        "env.step(torch.zeros(2, env.num_actions))\n"
+        "print('CACHE', jax.config.jax_compilation_cache_dir)\n"
+    )
+    inherited = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+    result = subprocess.run(
+        [sys.executable, "-c", script], cwd=Path(__file__).resolve().parents[1],
+        env={**inherited, "XDG_CACHE_HOME": str(tmp_path / "xdg"), **environment},
+        capture_output=True, text=True, timeout=240,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    return result
+
+
+def test_compilations_are_kept_between_runs_by_default(tmp_path):
+    result = _build_and_step_cartpole(tmp_path)
+    default_dir = tmp_path / "xdg" / "fast_td3" / "jax"
+    assert f"CACHE {default_dir}\n" in result.stdout
+    assert list(default_dir.glob("jit__step_all-*")) and list(default_dir.glob("jit__reset_all-*"))
+
+
+def test_a_compilation_cache_the_user_chose_wins(tmp_path):
+    chosen = tmp_path / "mine"
+    result = _build_and_step_cartpole(tmp_path, JAX_COMPILATION_CACHE_DIR=str(chosen))
+    assert f"CACHE {chosen}\n" in result.stdout and list(chosen.glob("jit__step_all-*"))
+    assert not (tmp_path / "xdg" / "fast_td3").exists()
+    result = _build_and_step_cartpole(tmp_path, JAX_ENABLE_COMPILATION_CACHE="false")
+    assert "CACHE None\n" in result.stdout and not (tmp_path / "xdg" / "fast_td3").exists()
+
+
 # --- T1 on the Menagerie stand-in ---
 
 

@@ -1,16 +1,28 @@
-"""Shared test setup: JAX's persistent compilation cache, so that a Playground env built twice with
-the same shapes (a training and an evaluation env, or two tests) compiles once per session."""
+"""Shared test setup: JAX's persistent compilation cache in a temporary folder, so that a Playground
+env built again with the same shapes (by a later test, or a script the tests run) loads its
+compilations instead of compiling again."""
 
 import pytest
 
 
 @pytest.fixture(scope="session", autouse=True)
 def jax_compilation_cache(tmp_path_factory):
+    import os
+
     import jax
 
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax_cache")))
+    cache_dir = str(tmp_path_factory.mktemp("jax_cache"))
+    jax.config.update("jax_compilation_cache_dir", cache_dir)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    # scripts the tests run as subprocesses use it too, rather than the user's ~/.cache/fast_td3
+    previous = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = cache_dir
+    yield
+    if previous is None:
+        os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
+    else:
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = previous
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -1,7 +1,8 @@
 """The project's main job, fast_td3.py on T1JoystickRough, for a handful of iterations on CPU, and
-the report's baseline, ppo_baseline.py, on the same task. Both use the same env shapes (2 envs,
-6-step episodes), so the second test's envs come from JAX's compilation cache (tests/conftest.py;
---dist loadfile keeps this file on one worker)."""
+the report's baseline, ppo_baseline.py, on the same task (2 envs, 6-step episodes, tiny networks).
+Each builds a training and an evaluation env, and each env compiles its own reset and step: in one
+process JAX lowers a second env's step with other private-function names, so its persistent cache
+(tests/conftest.py) does not match. About 2 minutes per test on 2 cores."""
 
 import csv
 from pathlib import Path
@@ -20,7 +21,7 @@ def test_fast_td3_trains_on_t1_joystick_rough(tmp_path):
     if not (MENAGERIE_STANDIN / "booster_t1").is_dir():
         pytest.fail(f"the Menagerie stand-in is missing at {MENAGERIE_STANDIN}")
     out = tmp_path / "run"
-    # tiny settings; the eval env has the training env's shapes so it reuses its compilation
+    # tiny settings
     row = fast_td3.main([
         "--env", "T1JoystickRough", "--device", "cpu", "--menagerie-path", str(MENAGERIE_STANDIN),
         "--num-envs", "2", "--num-eval-envs", "2", "--total-steps", "24", "--episode-length", "6",

@@ -1,6 +1,6 @@
-"""Shared test setup: JAX's persistent compilation cache in a temporary folder, so that a Playground
-env built again with the same shapes (by a later test, or a script the tests run) loads its
-compilations instead of compiling again."""
+"""Shared test setup: JAX's persistent compilation cache in a temporary folder, for this process and
+the scripts the tests run as subprocesses, so that the tests never write to the user's
+~/.cache/fast_td3 and a compilation lowered the same way again is loaded, not redone."""
 
 import pytest
 

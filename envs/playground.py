@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import weakref
 from collections.abc import Mapping
 from typing import Any, NamedTuple
 
@@ -265,6 +266,10 @@ class _StepOutput(NamedTuple):
     metrics: Any  # float32 [N, len(metric_names)]
 
 
+# (task, config, num_envs, device, Menagerie) -> the env whose compiled reset and step others reuse
+_COMPILED: weakref.WeakValueDictionary[tuple, PlaygroundVecEnv] = weakref.WeakValueDictionary()
+
+
 class PlaygroundVecEnv(VecEnv):
     """``num_envs`` copies of Playground task ``name`` (a canonical registry name)."""
 
@@ -366,13 +371,36 @@ class PlaygroundVecEnv(VecEnv):
             key for key, leaf in step_shapes.metrics.items() if leaf.shape == (self.num_envs,)
         )
 
-        # Python side effect, so it counts traces (= compilations) of the step, not calls.
-        self.step_traces = 0
-        # No buffer donation: the tensors handed to torch alias the outputs of these functions.
-        self._jitted_reset = jax.jit(self._reset_all)
-        self._jitted_step = jax.jit(self._step_all)
+        # Envs of one task, configuration, size and device (a run's training and evaluation envs)
+        # share one compiled reset and step. JAX would compile a second env's again, and even its
+        # persistent cache misses: it lowers the same program with other private-function names.
+        # The seed only enters as a key, an argument. Randomised models are per-seed constants
+        # inside the functions, so domain randomisation never shares.
+        from mujoco_playground._src import mjx_env
+
+        share_key = None if randomizer is not None else (
+            name, str(config), self.num_envs, str(self.jax_device),
+            str(mjx_env.MENAGERIE_PATH) if needs_menagerie(name) else None,
+        )
+        owner = _COMPILED.get(share_key) if share_key is not None else None
+        if owner is None:
+            # a Python side effect, so it counts traces (= compilations) of the step, not calls
+            self._step_trace_count = [0]
+            # No buffer donation: the tensors handed to torch alias the outputs of these functions.
+            self._jitted_reset = jax.jit(self._reset_all)
+            self._jitted_step = jax.jit(self._step_all)
+            if share_key is not None:
+                _COMPILED[share_key] = self
+        else:
+            self._step_trace_count = owner._step_trace_count
+            self._jitted_reset, self._jitted_step = owner._jitted_reset, owner._jitted_step
         self._carry: _Carry | None = None
         self._renderer = None
+
+    @property
+    def step_traces(self) -> int:
+        """How often the step was traced (= compiled), by this env or the envs it shares it with."""
+        return self._step_trace_count[0]
 
     # --- JAX side (traced) ---
 
@@ -437,7 +465,7 @@ class PlaygroundVecEnv(VecEnv):
         import jax
         import jax.numpy as jnp
 
-        self.step_traces += 1
+        self._step_trace_count[0] += 1
         stepped = self._physics_step(carry.env_state, jnp.clip(actions, -1.0, 1.0))
 
         episode_steps = carry.episode_steps + 1

@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import weakref
 from pathlib import Path
 
 import jax
@@ -141,6 +142,36 @@ def test_cartpole_termination_is_not_a_time_out(cartpole):
     assert dones.tolist() == [False, True, True, True]
     assert infos["time_outs"].tolist() == [False, False, True, True]
     assert obs.isfinite().all()
+
+
+def test_envs_of_one_configuration_share_their_compiled_step(monkeypatch):
+    import envs.playground as playground
+
+    def rollout(env) -> list[torch.Tensor]:
+        """Reset observations, then each step's observations, rewards, dones and final observations."""
+        generator = torch.Generator().manual_seed(5)
+        tensors = [env.reset()[0]]
+        for _ in range(4):
+            obs, rewards, dones, infos = env.step(random_actions(env, generator))
+            tensors += [obs, rewards, dones, infos["final_obs"]]
+        return tensors
+
+    monkeypatch.setattr(playground, "_COMPILED", weakref.WeakValueDictionary())
+    first = PlaygroundVecEnv("CartpoleBalance", 3, seed=1, episode_length=3)
+    second = PlaygroundVecEnv("CartpoleBalance", 3, seed=2, episode_length=3)
+    other = PlaygroundVecEnv("CartpoleBalance", 3, seed=2, episode_length=4)  # another configuration
+    first_rollout, second_rollout, other_rollout = rollout(first), rollout(second), rollout(other)
+    assert second._jitted_step is first._jitted_step and other._jitted_step is not first._jitted_step
+    assert first.step_traces == second.step_traces == 1 and other.step_traces == 1
+    assert not torch.equal(first_rollout[0], second_rollout[0])  # its own seed
+    # the reference: the same env compiled on its own
+    monkeypatch.setattr(playground, "_COMPILED", weakref.WeakValueDictionary())
+    alone = PlaygroundVecEnv("CartpoleBalance", 3, seed=2, episode_length=3)
+    assert alone._jitted_step is not first._jitted_step
+    for shared, own in zip(second_rollout, rollout(alone), strict=True):
+        torch.testing.assert_close(shared, own)
+    assert bool(second_rollout[11].all())  # step 3: the 3-step episodes ended (and reset) within it
+    assert len(other_rollout) == len(first_rollout)
 
 
 def test_cartpole_render_frame_or_one_line_reason(cartpole):

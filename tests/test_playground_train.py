@@ -1,8 +1,7 @@
 """The project's main job, fast_td3.py on T1JoystickRough, for a handful of iterations on CPU, and
 the report's baseline, ppo_baseline.py, on the same task (2 envs, 6-step episodes, tiny networks).
-Each builds a training and an evaluation env, and each env compiles its own reset and step: in one
-process JAX lowers a second env's step with other private-function names, so its persistent cache
-(tests/conftest.py) does not match. About 2 minutes per test on 2 cores."""
+Each run's evaluation env reuses its training env's compiled reset and step (same task, config and
+size), so each test compiles T1 once: about 80 s per test on 2 cores."""
 
 import csv
 from pathlib import Path

@@ -171,7 +171,8 @@ def test_envs_of_one_configuration_share_their_compiled_step(monkeypatch):
     for shared, own in zip(second_rollout, rollout(alone), strict=True):
         torch.testing.assert_close(shared, own)
     assert bool(second_rollout[11].all())  # step 3: the 3-step episodes ended (and reset) within it
-    assert len(other_rollout) == len(first_rollout)
+    # the other configuration ran its own step: its 4-step episodes end at step 4, not 3
+    assert not bool(other_rollout[11].any()) and bool(other_rollout[15].all())
 
 
 def test_cartpole_render_frame_or_one_line_reason(cartpole):

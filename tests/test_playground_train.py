@@ -16,16 +16,22 @@ from envs.playground import PlaygroundVecEnv
 MENAGERIE_STANDIN = Path(__file__).resolve().parents[2] / "shared" / "menagerie-standin"
 
 
-def test_fast_td3_trains_on_t1_joystick_rough(tmp_path):
+def tiny_t1_run(out: Path) -> list[str]:
+    """The flags both tests share: T1JoystickRough on CPU with 2 training and 2 evaluation envs of
+    6-step episodes (one env size, so the evaluation env reuses the compiled step) and tiny networks."""
     if not (MENAGERIE_STANDIN / "booster_t1").is_dir():
         pytest.fail(f"the Menagerie stand-in is missing at {MENAGERIE_STANDIN}")
-    out = tmp_path / "run"
-    # tiny settings
-    row = fast_td3.main([
+    return [
         "--env", "T1JoystickRough", "--device", "cpu", "--menagerie-path", str(MENAGERIE_STANDIN),
         "--num-envs", "2", "--num-eval-envs", "2", "--total-steps", "24", "--episode-length", "6",
-        "--learning-starts", "2", "--batch-size", "16", "--buffer-size", "20",
-        "--actor-hidden-dims", "16", "--critic-hidden-dims", "16", "--num-atoms", "11", "--out", str(out),
+        "--actor-hidden-dims", "16", "--critic-hidden-dims", "16", "--out", str(out),
+    ]
+
+
+def test_fast_td3_trains_on_t1_joystick_rough(tmp_path):
+    out = tmp_path / "run"
+    row = fast_td3.main([
+        *tiny_t1_run(out), "--learning-starts", "2", "--batch-size", "16", "--buffer-size", "20", "--num-atoms", "11",
     ])
     config = (out / "config.yaml").read_text()
     assert "env: T1JoystickRoughTerrain" in config and "gamma: 0.97" in config  # the Playground suite's values
@@ -39,15 +45,10 @@ def test_fast_td3_trains_on_t1_joystick_rough(tmp_path):
 
 
 def test_ppo_trains_on_t1_joystick_rough_with_the_privileged_critic(tmp_path):
-    if not (MENAGERIE_STANDIN / "booster_t1").is_dir():
-        pytest.fail(f"the Menagerie stand-in is missing at {MENAGERIE_STANDIN}")
     out = tmp_path / "run"
     row = ppo_baseline.main([
-        "--env", "T1JoystickRough", "--device", "cpu", "--menagerie-path", str(MENAGERIE_STANDIN),
-        "--num-envs", "2", "--num-eval-envs", "2", "--total-steps", "24", "--episode-length", "6",
-        "--num-steps-per-env", "4", "--num-minibatches", "2", "--num-epochs", "1",
-        "--actor-hidden-dims", "16", "--critic-hidden-dims", "16", "--eval-interval", "1",
-        "--log-interval", "1", "--out", str(out),
+        *tiny_t1_run(out), "--num-steps-per-env", "4", "--num-minibatches", "2", "--num-epochs", "1",
+        "--eval-interval", "1", "--log-interval", "1",
     ])
     config = (out / "config.yaml").read_text()
     # the suite's gamma and Brax PPO settings, with the T1/G1 joystick overrides of hparams.yaml

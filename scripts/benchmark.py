@@ -217,6 +217,10 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
     results["critic_update"] = time_torch(critic_step, device, repeats, warmup=5)
     results["actor_update"] = time_torch(actor_step, device, repeats, warmup=5)
 
+    # on average over iterations, as training runs them
+    actor_updates_per_iteration = args.num_updates / args.policy_frequency
+    state["updates"] = 0
+
     def iteration(mark_every_call: bool):
         with torch.no_grad():
             if on_cuda and mark_every_call:
@@ -226,12 +230,15 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
         buffer.extend(state["obs"], state["critic_obs"], actions, rewards, dones, infos["time_outs"],
                       infos["final_obs"], infos["final_critic_obs"])
         state["obs"], state["critic_obs"] = next_obs, infos["critic_obs"]
-        for update in range(args.num_updates):
+        for _ in range(args.num_updates):
             batch = buffer.sample(args.batch_size, args.num_steps, args.gamma)
             if on_cuda:
                 torch.compiler.cudagraph_mark_step_begin()
             update_critic(batch)
-            if (update + 1) % args.policy_frequency == 0:
+            # counted over all updates, as fast_td3.py counts them (num_updates need not be a
+            # multiple of policy_frequency)
+            state["updates"] += 1
+            if state["updates"] % args.policy_frequency == 0:
                 if on_cuda and mark_every_call:
                     torch.compiler.cudagraph_mark_step_begin()
                 update_actor(batch)
@@ -244,7 +251,7 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
     # what the iteration would cost if its pieces cost what they cost alone
     pieces_sum = (results["env_step"] + results["policy"] + results["replay_insert"]
                   + args.num_updates * (results["replay_sample"] + results["critic_update"])
-                  + args.num_updates // args.policy_frequency * results["actor_update"])
+                  + actor_updates_per_iteration * results["actor_update"])
     # a whole iteration too: device-busy time against its wall time shows how much of the gap over
     # the pieces' sum is the device waiting for the host
     profiles = None
@@ -275,8 +282,7 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
         "critic_update": critic_update_flops / flop_s,
         "actor_update": actor_update_flops / flop_s,
     }
-    updates_floor = args.num_updates * floors["critic_update"] + (
-        args.num_updates // args.policy_frequency) * floors["actor_update"]
+    updates_floor = args.num_updates * floors["critic_update"] + actor_updates_per_iteration * floors["actor_update"]
     floors["iteration"] = (results["bare_physics"] or results["env_step"]) + updates_floor
     floors["iteration_marked"] = floors["iteration"]
     # The throughput issue's own yardstick: the iteration against the env step as measured (the

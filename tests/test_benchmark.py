@@ -48,6 +48,22 @@ def test_benchmark_smoke_on_cpu(tmp_path):
         seconds["env_step"] + 4 * floors["critic_update"] + 2 * floors["actor_update"])
 
 
+def test_benchmark_counts_actor_updates_across_iterations(tmp_path):
+    # 2 critic updates per iteration, an actor update every 4th: one every other iteration, as
+    # fast_td3.py runs them, so half an actor update per iteration (not 2 // 4 = 0)
+    benchmark = load_benchmark()
+    report = benchmark.main(["--env", "Pendulum-v1", "--num-envs", "2", "--repeats", "2", "--out",
+                             str(tmp_path / "bench.json"), "--", "--device", "cpu", "--batch-size", "16",
+                             "--buffer-size", "50", "--actor-hidden-dims", "8", "--critic-hidden-dims", "8",
+                             "--num-atoms", "5", "--num-updates", "2", "--policy-frequency", "4"])[0]
+    seconds, floors = report["seconds"], report["floor_seconds"]
+    alone = (seconds["env_step"] + seconds["policy"] + seconds["replay_insert"]
+             + 2 * (seconds["replay_sample"] + seconds["critic_update"]) + 0.5 * seconds["actor_update"])
+    assert report["pieces_sum_seconds"] == pytest.approx(alone)
+    assert report["env_step_and_update_floors_seconds"] == pytest.approx(
+        seconds["env_step"] + 2 * floors["critic_update"] + 0.5 * floors["actor_update"])
+
+
 def test_benchmark_profile_on_cpu(tmp_path, capsys):
     benchmark = load_benchmark()
     out = tmp_path / "bench.json"

@@ -169,14 +169,15 @@ def task_config(
     return config
 
 
-def _point_playground_at_menagerie(name: str, menagerie_path: str | os.PathLike | None) -> None:
-    """Makes Playground load robots from the given Menagerie instead of cloning its own copy.
+def _point_playground_at_menagerie(name: str, menagerie_path: str | os.PathLike | None) -> str | None:
+    """Makes Playground load robots from the given Menagerie instead of cloning its own copy, and
+    returns the Menagerie folder the task will load from (None for a task without a robot model).
 
     Playground reads ``mjx_env.MENAGERIE_PATH`` when a task is built (and clones into it when it
     does not exist), so setting it first is enough. The setting is process-wide.
     """
     if not needs_menagerie(name):
-        return
+        return None
     from etils import epath
     from mujoco_playground._src import mjx_env
 
@@ -187,6 +188,7 @@ def _point_playground_at_menagerie(name: str, menagerie_path: str | os.PathLike 
     elif not mjx_env.MENAGERIE_PATH.exists():
         # Playground would start a git clone here, which fails or hangs on offline clusters.
         raise EnvError(missing_message(robot or "robot"))
+    return str(mjx_env.MENAGERIE_PATH)
 
 
 def default_compilation_cache_dir() -> str:
@@ -313,7 +315,7 @@ class PlaygroundVecEnv(VecEnv):
         randomizer = registry.get_domain_randomizer(name) if domain_randomization else None
         if domain_randomization and randomizer is None:
             raise EnvError(f"{name} has no domain randomizer in Playground; leave --domain-randomization off")
-        _point_playground_at_menagerie(name, menagerie_path)
+        menagerie_in_use = _point_playground_at_menagerie(name, menagerie_path)
 
         _keep_compilations_between_runs()
         self.jax_device = _jax_device_for(self.device)
@@ -376,11 +378,8 @@ class PlaygroundVecEnv(VecEnv):
         # persistent cache misses: it lowers the same program with other private-function names.
         # The seed only enters as a key, an argument. Randomised models are per-seed constants
         # inside the functions, so domain randomisation never shares.
-        from mujoco_playground._src import mjx_env
-
         share_key = None if randomizer is not None else (
-            name, str(config), self.num_envs, str(self.jax_device),
-            str(mjx_env.MENAGERIE_PATH) if needs_menagerie(name) else None,
+            name, str(config), self.num_envs, str(self.jax_device), menagerie_in_use,
         )
         owner = _COMPILED.get(share_key) if share_key is not None else None
         if owner is None:

@@ -16,13 +16,25 @@ def load_benchmark():
     return module
 
 
+def tiny_argv(out: Path, num_updates: int, policy_frequency: int) -> list[str]:
+    """benchmark.py's arguments for Pendulum-v1 at sizes that run in seconds on CPU."""
+    return ["--env", "Pendulum-v1", "--num-envs", "2", "--repeats", "2", "--out", str(out), "--",
+            "--device", "cpu", "--batch-size", "16", "--buffer-size", "50",
+            "--actor-hidden-dims", "8", "--critic-hidden-dims", "8", "--num-atoms", "5",
+            "--num-updates", str(num_updates), "--policy-frequency", str(policy_frequency)]
+
+
+def pieces_alone(seconds: dict, critic_updates: float, actor_updates: float) -> float:
+    """An iteration's cost if each piece cost what it costs timed alone (computed here by hand)."""
+    return (seconds["env_step"] + seconds["policy"] + seconds["replay_insert"]
+            + critic_updates * (seconds["replay_sample"] + seconds["critic_update"])
+            + actor_updates * seconds["actor_update"])
+
+
 def test_benchmark_smoke_on_cpu(tmp_path):
     benchmark = load_benchmark()
     out = tmp_path / "bench.json"
-    reports = benchmark.main(["--env", "Pendulum-v1", "--num-envs", "2", "--repeats", "2", "--out", str(out), "--",
-                              "--device", "cpu", "--batch-size", "16", "--buffer-size", "50",
-                              "--actor-hidden-dims", "8", "--critic-hidden-dims", "8", "--num-atoms", "5",
-                              "--num-updates", "4", "--policy-frequency", "2"])
+    reports = benchmark.main(tiny_argv(out, num_updates=4, policy_frequency=2))
     assert json.loads(out.read_text()) == reports
     report = reports[0]
     assert report["num_envs"] == 2 and report["card"] == "cpu"
@@ -32,9 +44,7 @@ def test_benchmark_smoke_on_cpu(tmp_path):
     for piece in pieces:
         assert seconds[piece] > 0
     # 4 critic updates per iteration, an actor update after every 2nd
-    alone = (seconds["env_step"] + seconds["policy"] + seconds["replay_insert"]
-             + 4 * (seconds["replay_sample"] + seconds["critic_update"]) + 2 * seconds["actor_update"])
-    assert report["pieces_sum_seconds"] == pytest.approx(alone)
+    assert report["pieces_sum_seconds"] == pytest.approx(pieces_alone(seconds, 4, 2))
     assert report["seconds"]["bare_physics"] is None  # not a Playground task
     # the floor of the critic update follows the layer sizes: (3+1) x 8 + 8 x 5 multiply-adds per critic
     critic_forward = 2 * 2 * (4 * 8 + 8 * 5)
@@ -52,14 +62,9 @@ def test_benchmark_counts_actor_updates_across_iterations(tmp_path):
     # 2 critic updates per iteration, an actor update every 4th: one every other iteration, as
     # fast_td3.py runs them, so half an actor update per iteration (not 2 // 4 = 0)
     benchmark = load_benchmark()
-    report = benchmark.main(["--env", "Pendulum-v1", "--num-envs", "2", "--repeats", "2", "--out",
-                             str(tmp_path / "bench.json"), "--", "--device", "cpu", "--batch-size", "16",
-                             "--buffer-size", "50", "--actor-hidden-dims", "8", "--critic-hidden-dims", "8",
-                             "--num-atoms", "5", "--num-updates", "2", "--policy-frequency", "4"])[0]
+    report = benchmark.main(tiny_argv(tmp_path / "bench.json", num_updates=2, policy_frequency=4))[0]
     seconds, floors = report["seconds"], report["floor_seconds"]
-    alone = (seconds["env_step"] + seconds["policy"] + seconds["replay_insert"]
-             + 2 * (seconds["replay_sample"] + seconds["critic_update"]) + 0.5 * seconds["actor_update"])
-    assert report["pieces_sum_seconds"] == pytest.approx(alone)
+    assert report["pieces_sum_seconds"] == pytest.approx(pieces_alone(seconds, 2, 0.5))
     assert report["env_step_and_update_floors_seconds"] == pytest.approx(
         seconds["env_step"] + 2 * floors["critic_update"] + 0.5 * floors["actor_update"])
 

@@ -16,12 +16,17 @@ def load_benchmark():
     return module
 
 
-def tiny_argv(out: Path, num_updates: int, policy_frequency: int) -> list[str]:
-    """benchmark.py's arguments for Pendulum-v1 at sizes that run in seconds on CPU."""
-    return ["--env", "Pendulum-v1", "--num-envs", "2", "--repeats", "2", "--out", str(out), "--",
-            "--device", "cpu", "--batch-size", "16", "--buffer-size", "50",
-            "--actor-hidden-dims", "8", "--critic-hidden-dims", "8", "--num-atoms", "5",
-            "--num-updates", str(num_updates), "--policy-frequency", str(policy_frequency)]
+def tiny_argv(out: Path, num_updates: int | None = None, policy_frequency: int | None = None,
+              profile: bool = False) -> list[str]:
+    """benchmark.py's arguments for Pendulum-v1 at sizes that run in seconds on CPU; the update
+    counts left as None take hparams.yaml's values."""
+    argv = ["--env", "Pendulum-v1", "--num-envs", "2", "--repeats", "2", *(["--profile"] if profile else []),
+            "--out", str(out), "--", "--device", "cpu", "--batch-size", "16", "--buffer-size", "50",
+            "--actor-hidden-dims", "8", "--critic-hidden-dims", "8", "--num-atoms", "5"]
+    for flag, value in (("--num-updates", num_updates), ("--policy-frequency", policy_frequency)):
+        if value is not None:
+            argv += [flag, str(value)]
+    return argv
 
 
 def pieces_alone(seconds: dict, critic_updates: float, actor_updates: float) -> float:
@@ -72,10 +77,7 @@ def test_benchmark_counts_actor_updates_across_iterations(tmp_path):
 def test_benchmark_profile_on_cpu(tmp_path, capsys):
     benchmark = load_benchmark()
     out = tmp_path / "bench.json"
-    reports = benchmark.main(["--env", "Pendulum-v1", "--num-envs", "2", "--repeats", "2", "--profile",
-                              "--out", str(out), "--", "--device", "cpu", "--batch-size", "16",
-                              "--buffer-size", "50", "--actor-hidden-dims", "8", "--critic-hidden-dims", "8",
-                              "--num-atoms", "5"])
+    reports = benchmark.main(tiny_argv(out, profile=True))
     profile = json.loads(out.read_text())[0]["profile"]
     assert profile == reports[0]["profile"] and set(profile) == {"critic_update", "actor_update", "iteration"}
     for summary in profile.values():

@@ -1,0 +1,50 @@
+#!/bin/bash
+# Two short GPU-host checks in one command, for a session with too little device time for
+# side_by_side.sh (~400 s with PPO_T=250):
+#   cores 0-7: ppo_baseline.py on T1JoystickFlat for PPO_T s of training, evaluated every PPO_EVAL
+#     iterations (PPO's first GPU run: env-steps/s, iteration time, evaluation cost);
+#   cores 8-15 (SACG=0 skips it): fast_sac.py on HBLike-H1Walk-v0 for STEPS env steps, as it is and
+#     with the temperature's Adam fused, counting "skipping cudagraphs" lines of each.
+#
+#   OUT=dir PPO_T=250 bash scripts/gpu_host/short_checks.sh
+# Writes to $OUT: ppo.log, ppo_metrics.csv, sacg_summary.txt, sacg_{plain,fused}_metrics.csv,
+# gpu_util.csv. Overrides: PPO_T (250), PPO_EVAL (30), PPO_SLACK (200 s past PPO_T before it is
+# stopped), PPO_ENV, SAC_ENV, SAC_WORKERS (8), SAC_CORES (8-15), STEPS (76800), GPU_ENV.
+OUT=${OUT:-/tmp/short_checks_out}; mkdir -p "$OUT"; T0=$(date +%s)
+
+sac_cudagraph_check() {
+  local fused=/tmp/fused_alpha
+  mkdir -p $fused
+  # the one change tried: fused=on_cuda on the temperature's optimiser, as the AdamWs have
+  sed 's/\[self.log_alpha\], lr=torch.tensor(args.alpha_lr, device=device), capturable=on_cuda/&, fused=on_cuda/' \
+    fast_sac.py > $fused/fast_sac.py
+  cp hparams.yaml $fused/; ln -sfn "$PWD/envs" $fused/envs
+  echo "fused edits: $(grep -c 'capturable=on_cuda, fused=on_cuda' $fused/fast_sac.py)"
+  for variant in plain fused; do
+    local script=fast_sac.py; [ $variant = fused ] && script=$fused/fast_sac.py
+    TORCH_LOGS=perf_hints python3 $script --env "${SAC_ENV:-HBLike-H1Walk-v0}" --num-workers "${SAC_WORKERS:-8}" \
+      --total-steps "${STEPS:-76800}" --eval-interval 0 --out runs/sacg_$variant > /tmp/sacg_$variant.log 2>&1
+    echo "== $variant rc $? skipping_cudagraphs $(grep -c 'skipping cudagraphs' /tmp/sacg_$variant.log)"
+    grep -m3 'skipping cudagraphs' /tmp/sacg_$variant.log
+    tail -c 1500 /tmp/sacg_$variant.log; echo
+    cp runs/sacg_$variant/metrics.csv "$OUT/sacg_${variant}_metrics.csv" && tail -2 runs/sacg_$variant/metrics.csv
+  done
+}
+
+source "${GPU_ENV:-scripts/gpu_host_env.sh}" || exit 1
+(while :; do nvidia-smi --query-gpu=timestamp,name,utilization.gpu,memory.used --format=csv,noheader \
+   >> "$OUT/gpu_util.csv" 2>/dev/null; sleep 10; done) &
+MONITOR=$!
+( timeout -s TERM -k 30 $(( ${PPO_T:-250} + ${PPO_SLACK:-200} )) taskset -c 0-7 python3 ppo_baseline.py \
+    --env "${PPO_ENV:-T1JoystickFlat}" --out runs/ppo_short --max-wall-time-s "${PPO_T:-250}" \
+    --eval-interval "${PPO_EVAL:-30}" > "$OUT/ppo.log" 2>&1
+  echo "ppo rc $? at $(( $(date +%s) - T0 )) s" >> "$OUT/ppo.log"
+  cp runs/ppo_short/metrics.csv "$OUT/ppo_metrics.csv" ) &
+PPO=$!
+if [ "${SACG:-1}" = 1 ]; then
+  export -f sac_cudagraph_check; export OUT SAC_ENV SAC_WORKERS STEPS
+  taskset -c "${SAC_CORES:-8-15}" bash -c sac_cudagraph_check > "$OUT/sacg_summary.txt" 2>&1
+fi
+wait $PPO; kill $MONITOR
+echo "total $(( $(date +%s) - T0 )) s"; tail -c 1500 "$OUT/ppo.log"; echo
+cat "$OUT/sacg_summary.txt" 2>/dev/null; tail -3 "$OUT/ppo_metrics.csv"

@@ -1,0 +1,65 @@
+#!/bin/bash
+# The three ten-minute GPU-host runs of the Playground, PPO and HumanoidBench-like issues, side by
+# side on one machine (16 cores, one GPU), so that they need ~15 minutes of device time together:
+#   cores 0-7, sharing the GPU: fast_td3.py and ppo_baseline.py on T1JoystickFlat, MAXT s each;
+#   cores 8-15: fast_td3.py on HBLike-H1Walk-v0 with 8 workers, MAXT_HB s.
+# The two T1 runs share the GPU, so each one's env-steps/s is below a run alone on the machine.
+#
+#   bash scripts/gpu_host/side_by_side.sh WAIT_S
+# starts the runs once per machine (under setsid, so they outlive the command), then copies the
+# three metrics.csv files and side.tgz (configs, log tails, GPU utilisation) to $OUT every 20 s for
+# up to WAIT_S seconds. Exit status 0: all finished; 3: still running (call it again at once,
+# on the same machine); 1: setup failed. Run it from the repository root with the wheels in .whl/
+# and the Menagerie stand-in in menagerie/ (scripts/gpu_host_env.sh). Environment overrides: MAXT
+# (620), MAXT_HB (610), T1_EVAL (2000 iterations), PPO_EVAL (90 iterations), T1_ENV, HB_ENV,
+# HB_WORKERS (8), CORES_A (0-7), CORES_B (8-15), *_EXTRA (more flags), GPU_ENV (the setup script).
+STATE=/tmp/side_by_side; RUNS=runs/side_by_side
+export CORES_A CORES_B MAXT MAXT_HB T1_EVAL PPO_EVAL T1_ENV HB_ENV HB_WORKERS T1_EXTRA PPO_EXTRA HB_EXTRA GPU_ENV
+
+if [ "$1" = --drive ]; then  # the runs themselves (started below under setsid)
+  source "${GPU_ENV:-scripts/gpu_host_env.sh}" || { echo "setup failed" > $STATE/done; exit 1; }
+  start() {  # name cores command...
+    local name=$1 cores=$2; shift 2
+    ( taskset -c "$cores" "$@" > $STATE/$name.log 2>&1; echo $? > $STATE/$name.rc ) &
+  }
+  start t1_td3 "${CORES_A:-0-7}" python3 fast_td3.py --env "${T1_ENV:-T1JoystickFlat}" --out $RUNS/t1_td3 \
+    --max-wall-time-s "${MAXT:-620}" --eval-interval "${T1_EVAL:-2000}" --log-interval 250 \
+    --save-interval 2000 $T1_EXTRA
+  start ppo "${CORES_A:-0-7}" python3 ppo_baseline.py --env "${T1_ENV:-T1JoystickFlat}" --out $RUNS/ppo \
+    --max-wall-time-s "${MAXT:-620}" --eval-interval "${PPO_EVAL:-90}" $PPO_EXTRA
+  start hb_td3 "${CORES_B:-8-15}" python3 fast_td3.py --env "${HB_ENV:-HBLike-H1Walk-v0}" \
+    --num-workers "${HB_WORKERS:-8}" --out $RUNS/hb_td3 --max-wall-time-s "${MAXT_HB:-610}" $HB_EXTRA
+  wait
+  echo finished > $STATE/done
+  exit 0
+fi
+
+WAIT=${1:-540}; T0=$(date +%s); OUT=${OUT:-/tmp/side_by_side_out}
+mkdir -p "$OUT" $STATE $RUNS
+if [ ! -f $STATE/started ]; then
+  date -u +%FT%TZ > $STATE/started
+  { nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv; nproc; } > $STATE/machine.txt 2>&1
+  setsid nohup bash "$0" --drive > $STATE/driver.log 2>&1 < /dev/null &
+  (while [ ! -f $STATE/done ]; do nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used \
+     --format=csv,noheader >> $STATE/gpu_util.csv 2>/dev/null; sleep 10; done) > /dev/null 2>&1 &
+  disown -a
+fi
+while :; do
+  for name in t1_td3 ppo hb_td3; do
+    [ -f $RUNS/$name/metrics.csv ] && cp $RUNS/$name/metrics.csv "$OUT/${name}_metrics.csv"
+    [ -f $STATE/$name.log ] && tail -c 20000 $STATE/$name.log > $STATE/$name.tail
+  done
+  ls -la $RUNS/*/checkpoints > $STATE/checkpoints.txt 2>&1
+  tar czf "$OUT/side.tgz" --exclude='*.log' -C / "${STATE#/}" \
+    $(ls -d "$PWD"/$RUNS/*/config.yaml 2>/dev/null | sed 's|^/||') 2>/dev/null
+  if [ -f $STATE/done ]; then
+    echo "all finished: $(cat $STATE/done)"
+    for name in t1_td3 ppo hb_td3; do echo "== $name rc $(cat $STATE/$name.rc 2>/dev/null)"; tail -c 600 $STATE/$name.log; echo; done
+    exit 0
+  fi
+  [ $(( $(date +%s) - T0 )) -ge "$WAIT" ] && break
+  sleep 20
+done
+echo "still running after $WAIT s"
+for name in t1_td3 ppo hb_td3; do echo "== $name"; tail -c 300 $STATE/$name.log 2>/dev/null; echo; done
+exit 3

@@ -8,8 +8,9 @@
 #   bash scripts/gpu_host/side_by_side.sh WAIT_S
 # starts the runs once per machine (under setsid, so they outlive the command), then copies the
 # three metrics.csv files and side.tgz (configs, log tails, GPU utilisation) to $OUT every 20 s for
-# up to WAIT_S seconds. Exit status 0: all finished; 3: still running (call it again at once,
-# on the same machine); 1: setup failed. Run it from the repository root with the wheels in .whl/
+# up to WAIT_S seconds (default 240). Exit status 0: all finished; 3: still running (call it again
+# at once, on the same machine); 1: setup failed. The runs go on between calls, so short calls cost
+# nothing but a transfer, and a machine taken back mid-call loses only that call's files. Run it from the repository root with the wheels in .whl/
 # and the Menagerie stand-in in menagerie/ (scripts/gpu_host_env.sh). Environment overrides: MAXT
 # (620), MAXT_HB (610), T1_EVAL (2000 iterations), PPO_EVAL (90 iterations), T1_ENV, HB_ENV,
 # HB_WORKERS (8), CORES_A (0-7), CORES_B (8-15), *_EXTRA (more flags), GPU_ENV (the setup script).
@@ -34,7 +35,7 @@ if [ "$1" = --drive ]; then  # the runs themselves (started below under setsid)
   exit 0
 fi
 
-WAIT=${1:-540}; T0=$(date +%s); OUT=${OUT:-/tmp/side_by_side_out}
+WAIT=${1:-240}; T0=$(date +%s); OUT=${OUT:-/tmp/side_by_side_out}
 mkdir -p "$OUT" $STATE $RUNS
 if [ ! -f $STATE/started ]; then
   date -u +%FT%TZ > $STATE/started

@@ -2,13 +2,18 @@
 the scripts the tests run as subprocesses, so that the tests never write to the user's
 ~/.cache/fast_td3 and a compilation lowered the same way again is loaded, not redone."""
 
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+
 import pytest
 
 
 @pytest.fixture(scope="session", autouse=True)
 def jax_compilation_cache(tmp_path_factory):
-    import os
-
     import jax
 
     cache_dir = str(tmp_path_factory.mktemp("jax_cache"))
@@ -39,12 +44,6 @@ def preempt():
     """Runs an algorithm script in its own process group until metrics.csv has two rows, then sends
     SIGTERM to the whole group (as `timeout` and cluster schedulers do) and returns the script's
     stdout once it has exited with status 0."""
-    import csv
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
 
     def run(script, argv, out, timeout_s=240):
         process = subprocess.Popen([sys.executable, str(script), *argv, "--out", str(out)],

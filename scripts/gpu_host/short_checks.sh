@@ -19,7 +19,9 @@ sac_cudagraph_check() {
   sed 's/\[self.log_alpha\], lr=torch.tensor(args.alpha_lr, device=device), capturable=on_cuda/&, fused=on_cuda/' \
     fast_sac.py > $fused/fast_sac.py
   cp hparams.yaml $fused/; ln -sfn "$PWD/envs" $fused/envs
-  echo "fused edits: $(grep -c 'capturable=on_cuda, fused=on_cuda' $fused/fast_sac.py)"
+  # the AdamWs' line has "capturable=on_cuda, fused=on_cuda" too: check the temperature's line itself
+  grep -q 'log_alpha\], lr=.*capturable=on_cuda, fused=on_cuda' $fused/fast_sac.py \
+    || { echo "the temperature optimiser's line in fast_sac.py changed; update the sed above"; return 1; }
   for variant in plain fused; do
     local script=fast_sac.py; [ $variant = fused ] && script=$fused/fast_sac.py
     TORCH_LOGS=perf_hints python3 $script --env "${SAC_ENV:-HBLike-H1Walk-v0}" --num-workers "${SAC_WORKERS:-8}" \

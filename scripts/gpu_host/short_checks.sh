@@ -34,8 +34,10 @@ sac_cudagraph_check() {
 }
 
 source "${GPU_ENV:-scripts/gpu_host_env.sh}" || exit 1
+# every 10 s: GPU utilisation, and PPO's metrics so far (a call cut short still returns them)
 (while :; do nvidia-smi --query-gpu=timestamp,name,utilization.gpu,memory.used --format=csv,noheader \
-   >> "$OUT/gpu_util.csv" 2>/dev/null; sleep 10; done) &
+   >> "$OUT/gpu_util.csv" 2>/dev/null; cp runs/ppo_short/metrics.csv "$OUT/ppo_metrics.csv" 2>/dev/null
+   sleep 10; done) &
 MONITOR=$!
 ( timeout -s TERM -k 30 $(( ${PPO_T:-250} + ${PPO_SLACK:-200} )) taskset -c 0-7 python3 ppo_baseline.py \
     --env "${PPO_ENV:-T1JoystickFlat}" --out runs/ppo_short --max-wall-time-s "${PPO_T:-250}" \

@@ -11,6 +11,9 @@
 # gpu_util.csv. Overrides: PPO_T (250), PPO_EVAL (30), PPO_SLACK (200 s past PPO_T before it is
 # stopped), PPO_ENV, SAC_ENV, SAC_WORKERS (8), SAC_CORES (8-15), STEPS (76800), GPU_ENV.
 OUT=${OUT:-/tmp/short_checks_out}; mkdir -p "$OUT"; T0=$(date +%s)
+# run directories of their own, so that a second call on the same warm machine neither meets the
+# first call's --out (which the scripts refuse) nor returns its metrics as this call's
+PPO_RUN=runs/ppo_short_$T0; SAC_RUN=runs/sacg_$T0
 
 sac_cudagraph_check() {
   local fused=/tmp/fused_alpha
@@ -25,28 +28,28 @@ sac_cudagraph_check() {
   for variant in plain fused; do
     local script=fast_sac.py; [ $variant = fused ] && script=$fused/fast_sac.py
     TORCH_LOGS=perf_hints python3 $script --env "${SAC_ENV:-HBLike-H1Walk-v0}" --num-workers "${SAC_WORKERS:-8}" \
-      --total-steps "${STEPS:-76800}" --eval-interval 0 --out runs/sacg_$variant > /tmp/sacg_$variant.log 2>&1
+      --total-steps "${STEPS:-76800}" --eval-interval 0 --out ${SAC_RUN}_$variant > /tmp/sacg_$variant.log 2>&1
     echo "== $variant rc $? skipping_cudagraphs $(grep -c 'skipping cudagraphs' /tmp/sacg_$variant.log)"
     grep -m3 'skipping cudagraphs' /tmp/sacg_$variant.log
     tail -c 1500 /tmp/sacg_$variant.log; echo
-    cp runs/sacg_$variant/metrics.csv "$OUT/sacg_${variant}_metrics.csv" && tail -2 runs/sacg_$variant/metrics.csv
+    cp ${SAC_RUN}_$variant/metrics.csv "$OUT/sacg_${variant}_metrics.csv" && tail -2 ${SAC_RUN}_$variant/metrics.csv
   done
 }
 
 source "${GPU_ENV:-scripts/gpu_host_env.sh}" || exit 1
 # every 10 s: GPU utilisation, and PPO's metrics so far (a call cut short still returns them)
 (while :; do nvidia-smi --query-gpu=timestamp,name,utilization.gpu,memory.used --format=csv,noheader \
-   >> "$OUT/gpu_util.csv" 2>/dev/null; cp runs/ppo_short/metrics.csv "$OUT/ppo_metrics.csv" 2>/dev/null
+   >> "$OUT/gpu_util.csv" 2>/dev/null; cp $PPO_RUN/metrics.csv "$OUT/ppo_metrics.csv" 2>/dev/null
    sleep 10; done) &
 MONITOR=$!
 ( timeout -s TERM -k 30 $(( ${PPO_T:-250} + ${PPO_SLACK:-200} )) taskset -c 0-7 python3 ppo_baseline.py \
-    --env "${PPO_ENV:-T1JoystickFlat}" --out runs/ppo_short --max-wall-time-s "${PPO_T:-250}" \
+    --env "${PPO_ENV:-T1JoystickFlat}" --out $PPO_RUN --max-wall-time-s "${PPO_T:-250}" \
     --eval-interval "${PPO_EVAL:-30}" > "$OUT/ppo.log" 2>&1
   echo "ppo rc $? at $(( $(date +%s) - T0 )) s" >> "$OUT/ppo.log"
-  cp runs/ppo_short/metrics.csv "$OUT/ppo_metrics.csv" ) &
+  cp $PPO_RUN/metrics.csv "$OUT/ppo_metrics.csv" ) &
 PPO=$!
 if [ "${SACG:-1}" = 1 ]; then
-  export -f sac_cudagraph_check; export OUT SAC_ENV SAC_WORKERS STEPS
+  export -f sac_cudagraph_check; export OUT SAC_ENV SAC_WORKERS STEPS SAC_RUN
   taskset -c "${SAC_CORES:-8-15}" bash -c sac_cudagraph_check > "$OUT/sacg_summary.txt" 2>&1
 fi
 wait $PPO; kill $MONITOR

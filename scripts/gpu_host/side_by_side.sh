@@ -12,9 +12,9 @@
 # at once, on the same machine); 1: setup failed. The runs go on between calls, so short calls cost
 # nothing but a transfer, and a machine taken back mid-call loses only that call's files. Run it
 # from the repository root with the wheels in .whl/ and the Menagerie stand-in in menagerie/
-# (scripts/gpu_host_env.sh). Environment overrides: MAXT
-# (620), MAXT_HB (610), T1_EVAL (2000 iterations), PPO_EVAL (90 iterations), T1_ENV, HB_ENV,
-# HB_WORKERS (8), CORES_A (0-7), CORES_B (8-15), *_EXTRA (more flags), GPU_ENV (the setup script).
+# (scripts/gpu_host_env.sh). Environment overrides: MAXT (620), MAXT_HB (610), T1_EVAL (2000
+# iterations), PPO_EVAL (90 iterations), T1_ENV, HB_ENV, HB_WORKERS (8), CORES_A (0-7), CORES_B
+# (8-15), *_EXTRA (more flags), GPU_ENV (the setup script).
 STATE=/tmp/side_by_side; RUNS=runs/side_by_side
 export CORES_A CORES_B MAXT MAXT_HB T1_EVAL PPO_EVAL T1_ENV HB_ENV HB_WORKERS T1_EXTRA PPO_EXTRA HB_EXTRA GPU_ENV
 

@@ -131,8 +131,12 @@ def test_sigterm_writes_a_checkpoint_that_resumes(tmp_path, capsys, preempt, mod
     the iteration in flight, with its SubprocVecEnv workers still alive for a clean close. The
     off-policy scripts write their replay buffer beside that checkpoint, and resume updating at once."""
     out = tmp_path / "run"
+    # SIGTERM comes once two rows are logged, i.e. at iteration 4 or later (how much later depends on
+    # the machine's load): learning must start by then for the resumed iterations to update
+    learning_starts = [] if module is ppo_baseline else ["--learning-starts", "2"]
     stdout = preempt(REPO / f"{module.__name__}.py", ["--env", "Pendulum-v1", "--total-steps", "10000000",
-                                                      "--log-interval", "2", "--eval-interval", "0", *tiny], out)
+                                                      "--log-interval", "2", "--eval-interval", "0",
+                                                      *learning_starts, *tiny], out)
     checkpoints = list((out / "checkpoints").glob("step_*.pt"))
     assert len(checkpoints) == 1 and not (out / "checkpoints" / "final.pt").exists()
     assert f"stopped by SIGTERM; continue with --resume {checkpoints[0]}" in stdout
@@ -150,7 +154,7 @@ def test_sigterm_writes_a_checkpoint_that_resumes(tmp_path, capsys, preempt, mod
     assert resumed["wall_time_s"] > stopped["wall_time_s"]
     if module is not ppo_baseline:
         assert f"replay buffer restored: {stopped['iteration']} steps of each of 2 envs" in capsys.readouterr().out
-        # learning_starts (10) is long past: every one of the 3 iterations updates (--num-updates 1)
+        # learning_starts (2) is past: every one of the 3 iterations updates (--num-updates 1)
         assert resumed["updates"] == stopped["updates"] + 3
 
 

@@ -3,37 +3,28 @@
 # side_by_side.sh (~400 s with PPO_T=250):
 #   cores 0-7: ppo_baseline.py on T1JoystickFlat for PPO_T s of training, evaluated every PPO_EVAL
 #     iterations (PPO's first GPU run: env-steps/s, iteration time, evaluation cost);
-#   cores 8-15 (SACG=0 skips it): fast_sac.py on HBLike-H1Walk-v0 for STEPS env steps, as it is and
-#     with the temperature's Adam fused, counting "skipping cudagraphs" lines of each.
+#   cores 8-15 (SACG=0 skips it): fast_sac.py on HBLike-H1Walk-v0 for STEPS env steps, counting
+#     inductor's "skipping cudagraphs" lines (the temperature's foreach Adam caused one until its
+#     optimiser was fused).
 #
 #   OUT=dir PPO_T=250 bash scripts/gpu_host/short_checks.sh
-# Writes to $OUT: ppo.log, ppo_metrics.csv, sacg_summary.txt, sacg_{plain,fused}_metrics.csv,
+# Writes to $OUT: ppo.log, ppo_metrics.csv, ppo_config.yaml, sacg_summary.txt, sacg_metrics.csv,
 # gpu_util.csv. Overrides: PPO_T (250), PPO_EVAL (30), PPO_SLACK (200 s past PPO_T before it is
-# stopped), PPO_ENV, SAC_ENV, SAC_WORKERS (8), SAC_CORES (8-15), STEPS (76800), GPU_ENV.
+# stopped; it must cover the set-up and the evaluations, which wall_time_s leaves out: the first
+# one took ~85 s on an H200, so 50 s cut the run at 177 s of training), PPO_ENV, SAC_ENV,
+# SAC_WORKERS (8), SAC_CORES (8-15), STEPS (76800), GPU_ENV.
 OUT=${OUT:-/tmp/short_checks_out}; mkdir -p "$OUT"; T0=$(date +%s)
 # run directories of their own, so that a second call on the same warm machine neither meets the
 # first call's --out (which the scripts refuse) nor returns its metrics as this call's
 PPO_RUN=runs/ppo_short_$T0; SAC_RUN=runs/sacg_$T0
 
-sac_cudagraph_check() {
-  local fused=/tmp/fused_alpha
-  mkdir -p $fused
-  # the one change tried: fused=on_cuda on the temperature's optimiser, as the AdamWs have
-  sed 's/\[self.log_alpha\], lr=torch.tensor(args.alpha_lr, device=device), capturable=on_cuda/&, fused=on_cuda/' \
-    fast_sac.py > $fused/fast_sac.py
-  cp hparams.yaml $fused/; ln -sfn "$PWD/envs" $fused/envs
-  # the AdamWs' line has "capturable=on_cuda, fused=on_cuda" too: check the temperature's line itself
-  grep -q 'log_alpha\], lr=.*capturable=on_cuda, fused=on_cuda' $fused/fast_sac.py \
-    || { echo "the temperature optimiser's line in fast_sac.py changed; update the sed above"; return 1; }
-  for variant in plain fused; do
-    local script=fast_sac.py; [ $variant = fused ] && script=$fused/fast_sac.py
-    TORCH_LOGS=perf_hints python3 $script --env "${SAC_ENV:-HBLike-H1Walk-v0}" --num-workers "${SAC_WORKERS:-8}" \
-      --total-steps "${STEPS:-76800}" --eval-interval 0 --out ${SAC_RUN}_$variant > /tmp/sacg_$variant.log 2>&1
-    echo "== $variant rc $? skipping_cudagraphs $(grep -c 'skipping cudagraphs' /tmp/sacg_$variant.log)"
-    grep -m3 'skipping cudagraphs' /tmp/sacg_$variant.log
-    tail -c 1500 /tmp/sacg_$variant.log; echo
-    cp ${SAC_RUN}_$variant/metrics.csv "$OUT/sacg_${variant}_metrics.csv" && tail -2 ${SAC_RUN}_$variant/metrics.csv
-  done
+sac_cudagraph_check() {  # fast_sac.py as it is: inductor's "skipping cudagraphs" lines (0 expected)
+  TORCH_LOGS=perf_hints python3 fast_sac.py --env "${SAC_ENV:-HBLike-H1Walk-v0}" --num-workers "${SAC_WORKERS:-8}" \
+    --total-steps "${STEPS:-76800}" --eval-interval 0 --out $SAC_RUN > /tmp/sacg.log 2>&1
+  echo "== fast_sac rc $? skipping_cudagraphs $(grep -c 'skipping cudagraphs' /tmp/sacg.log)"
+  grep -m3 'skipping cudagraphs' /tmp/sacg.log
+  tail -c 1500 /tmp/sacg.log; echo
+  cp $SAC_RUN/metrics.csv "$OUT/sacg_metrics.csv" && tail -2 $SAC_RUN/metrics.csv
 }
 
 source "${GPU_ENV:-scripts/gpu_host_env.sh}" || exit 1
@@ -46,7 +37,7 @@ MONITOR=$!
     --env "${PPO_ENV:-T1JoystickFlat}" --out $PPO_RUN --max-wall-time-s "${PPO_T:-250}" \
     --eval-interval "${PPO_EVAL:-30}" > "$OUT/ppo.log" 2>&1
   echo "ppo rc $? at $(( $(date +%s) - T0 )) s" >> "$OUT/ppo.log"
-  cp $PPO_RUN/metrics.csv "$OUT/ppo_metrics.csv" ) &
+  cp $PPO_RUN/metrics.csv "$OUT/ppo_metrics.csv"; cp $PPO_RUN/config.yaml "$OUT/ppo_config.yaml" ) &
 PPO=$!
 if [ "${SACG:-1}" = 1 ]; then
   export -f sac_cudagraph_check; export OUT SAC_ENV SAC_WORKERS STEPS SAC_RUN

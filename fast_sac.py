@@ -1112,6 +1112,7 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     update_metrics: dict[str, torch.Tensor] = {}
     row: dict[str, float] = {}
     last_eval = (float("nan"), float("nan"))
+    shown_eval_return = float("nan")  # the progress bar keeps the newest evaluation until the next
     interval_start, interval_iterations = time.perf_counter(), 0
     # a restored replay buffer counts towards learning_starts
     collect_first = max(args.learning_starts, args.num_steps) - buffer.steps_written
@@ -1195,6 +1196,7 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
                 record = bool(args.render_interval) and (iteration % args.render_interval == 0 or done_training)
                 eval_start = time.perf_counter()
                 last_eval = evaluate_now(record)
+                shown_eval_return = last_eval[0]
                 eval_time = time.perf_counter() - eval_start
             if args.log_interval and iteration % args.log_interval == 0 or done_training or (
                 args.eval_interval and iteration % args.eval_interval == 0
@@ -1216,7 +1218,7 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
                     **{f"env/{k}": v.float().mean().item() for k, v in infos["log"].items()},
                 }
                 logger.log(row)
-                progress.set_postfix(ret=f"{row['train_return']:.3g}", eval=f"{last_eval[0]:.3g}")
+                progress.set_postfix(ret=f"{row['train_return']:.3g}", eval=f"{shown_eval_return:.3g}")
                 last_eval = (float("nan"), float("nan"))
                 episode_return_sum.zero_(), episode_length_sum.zero_(), episode_count.zero_()
                 interval_start, interval_iterations = time.perf_counter(), 0

@@ -910,6 +910,7 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     metric_count = 0
     row: dict[str, float] = {}
     last_eval = (float("nan"), float("nan"))
+    shown_eval_return = float("nan")  # the progress bar keeps the newest evaluation until the next
     interval_start, interval_iterations = time.perf_counter(), 0
     updates_per_iteration = args.num_epochs * args.num_minibatches
 
@@ -991,6 +992,7 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
                 record = bool(args.render_interval) and (iteration % args.render_interval == 0 or done_training)
                 eval_start = time.perf_counter()
                 last_eval = evaluate_now(record)
+                shown_eval_return = last_eval[0]
                 eval_time = time.perf_counter() - eval_start
             if args.log_interval and iteration % args.log_interval == 0 or done_training or (
                 args.eval_interval and iteration % args.eval_interval == 0
@@ -1013,7 +1015,7 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
                     **{f"env/{k}": v.float().mean().item() for k, v in infos["log"].items()},
                 }
                 logger.log(row)
-                progress.set_postfix(ret=f"{row['train_return']:.3g}", eval=f"{last_eval[0]:.3g}")
+                progress.set_postfix(ret=f"{row['train_return']:.3g}", eval=f"{shown_eval_return:.3g}")
                 last_eval = (float("nan"), float("nan"))
                 episode_return_sum.zero_(), episode_length_sum.zero_(), episode_count.zero_()
                 metric_sums, metric_count = {}, 0

@@ -2,10 +2,12 @@
 from, --max-wall-time-s stops with a final evaluation and holds across resumes, a resume from an
 earlier checkpoint drops the metrics rows (and TensorBoard events) past it, and a stop signal cuts
 an evaluation short so that a preempted run checkpoints within its grace period (a final evaluation
-cut short runs again on resume)."""
+cut short runs again on resume). Also what their progress bars show between evaluations."""
 
 import csv
+import itertools
 import math
+import re
 import signal
 from pathlib import Path
 
@@ -70,6 +72,22 @@ def test_a_stop_signal_cuts_an_evaluation_short(monkeypatch, module, tiny, per_i
     module.evaluate(agent, *policy, envs, False, [15])  # SIGTERM has arrived
     assert len(steps) == 1
     envs.close()
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_the_progress_bar_keeps_the_newest_evaluation_until_the_next(tmp_path, capsys, monkeypatch, module, tiny,
+                                                                     per_iteration):
+    """metrics.csv has an eval_return only in an evaluation's row; the bar keeps showing it."""
+    returns = iter([1.5, 2.5])
+    monkeypatch.setattr(module, "evaluate", lambda *args: (next(returns), 7.0, []))
+    out = tmp_path / "run"
+    module.main(["--env", "Pendulum-v1", "--total-steps", str(4 * per_iteration), "--out", str(out),
+                 "--log-interval", "1", "--eval-interval", "2", *tiny])
+    with open(out / "metrics.csv") as f:
+        assert [row["eval_return"] for row in csv.DictReader(f)] == ["nan", "1.5", "nan", "2.5"]
+    # rows at iterations 1 to 4, evaluations at 2 and 4; tqdm redraws a bar with the same postfix
+    shown = re.findall(r"eval=([^,\]\s]+)", capsys.readouterr().err)
+    assert [value for value, _ in itertools.groupby(shown)] == ["nan", "1.5", "2.5"]
 
 
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)

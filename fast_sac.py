@@ -738,8 +738,8 @@ class FastSAC(nn.Module):
             self.actor.parameters(), lr=torch.tensor(args.actor_lr, device=device), **optim
         )
         # Plain Adam for the temperature: weight decay would pull log_alpha towards 0 (alpha 1).
-        # Fused as well: the foreach Adam's step counter is a mutated input that makes inductor
-        # skip CUDA graphs for the whole actor update (NOTES.md, twentieth session).
+        # Fused like them: the foreach Adam's step counter is a mutated input, and inductor then
+        # runs the compiled actor update without CUDA graphs (NOTES.md, twentieth session).
         self.alpha_optimizer = torch.optim.Adam(
             [self.log_alpha], lr=torch.tensor(args.alpha_lr, device=device), capturable=on_cuda, fused=on_cuda
         )

@@ -288,9 +288,10 @@ def validate(args: Args) -> None:
     if args.device == "cuda" and not torch.cuda.is_available():
         raise ConfigError("--device cuda was asked for but torch sees no CUDA device; use --device cpu")
     check_env_options(args.env, num_envs=args.num_envs, **env_options_of(args))
-    if args.out and not args.resume:
+    if args.out:  # a resume may continue its own run directory, never write into another run's
         existing = Path(args.out)
-        if (existing / "metrics.csv").exists() or any((existing / "checkpoints").glob("*.pt")):
+        own_run = args.resume and existing.resolve() == Path(args.resume).resolve().parent.parent
+        if not own_run and ((existing / "metrics.csv").exists() or any((existing / "checkpoints").glob("*.pt"))):
             raise ConfigError(f"--out {args.out} already holds a run; continue it with --resume "
                               f"{existing / 'checkpoints'}/<checkpoint>.pt, or pass a new --out")
 
@@ -341,6 +342,10 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
         canonical, suite = resolve_env(saved.get("env", ""))
         base = check_types({**load_layers(canonical, suite), **saved}, f"checkpoint {known.resume}")
         base["resume"] = known.resume
+        # The run continues beside its checkpoint, wherever the run directory has been copied or
+        # moved since: the saved --out names where it was written, and would send the resumed run
+        # back there, over that directory's files.
+        base["out"] = None
     elif known.env:
         canonical, suite = resolve_env(known.env)
         base = check_types({**load_layers(canonical, suite), "env": canonical}, HPARAMS_PATH.name)

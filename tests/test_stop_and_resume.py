@@ -204,6 +204,34 @@ def test_a_fresh_run_into_a_directory_that_holds_a_run_is_refused(tmp_path, caps
     assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
 
 
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_a_moved_run_resumes_where_it_now_is_and_never_into_another_run(tmp_path, capsys, module, tiny,
+                                                                         per_iteration):
+    """The checkpoint's config names the --out it was written to; a resume of a copy must not go
+    back there (it rewrote the original's metrics.csv and final.pt), nor into a --out holding a run."""
+    original, moved = tmp_path / "run", tmp_path / "moved"
+    module.main(["--env", "Pendulum-v1", "--total-steps", str(4 * per_iteration), "--out", str(original),
+                 "--log-interval", "2", "--eval-interval", "0", "--save-interval", "2", *tiny])
+    moved.mkdir()
+    for path in original.rglob("*"):
+        if path.is_file():
+            (moved / path.relative_to(original)).parent.mkdir(parents=True, exist_ok=True)
+            (moved / path.relative_to(original)).write_bytes(path.read_bytes())
+    before = {path: path.read_bytes() for path in original.rglob("*") if path.is_file()}
+
+    module.main(["--resume", str(moved / "checkpoints" / f"step_{2 * per_iteration}.pt"),
+                 "--total-steps", str(6 * per_iteration)])
+    assert f"-> {moved}" in capsys.readouterr().out
+    assert env_steps_column(moved / "metrics.csv") == [per_iteration * i for i in (2, 4, 6)]
+    assert {path: path.read_bytes() for path in original.rglob("*") if path.is_file()} == before
+
+    with pytest.raises(SystemExit) as stop:
+        module.main(["--resume", str(moved / "checkpoints" / "final.pt"), "--out", str(original)])
+    assert stop.value.code == (f"{module.__name__}.py: error: --out {original} already holds a run; continue it "
+                               f"with --resume {original / 'checkpoints'}/<checkpoint>.pt, or pass a new --out")
+    assert {path: path.read_bytes() for path in original.rglob("*") if path.is_file()} == before
+
+
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS[1:])
 def test_sac_and_ppo_keep_num_envs_on_resume(tmp_path, module, tiny, per_iteration):
     """Their counters count iterations, and num_envs turns them into env steps (fast_td3.py counts env

@@ -125,13 +125,23 @@ def resolve_num_workers(num_envs: int, num_workers: int | None = None) -> int:
     return num_workers
 
 
+def _check_robot_model(canonical: str, options: dict[str, Any]) -> None:
+    # here in the main process: raised in a SubprocVecEnv worker, the same EnvError would reach the
+    # user as that worker's traceback and a broken pipe
+    if canonical.startswith("HBLike-"):
+        from envs.hblike import robot
+
+        robot.scene_file(options.get("menagerie_path"))
+
+
 def check_env_options(name: str, *, num_envs: int | None = None, **options: Any) -> None:
-    """Raises EnvError for an unknown task or an option its suite cannot honour (cheap: no env built);
-    given ``num_envs``, also for a ``num_workers`` that does not divide it."""
+    """Raises EnvError for an unknown task, an option its suite cannot honour or a missing robot model
+    (cheap: no env built); given ``num_envs``, also for a ``num_workers`` that does not divide it."""
     canonical, suite = resolve_env(name)
     _refuse_unsupported(suite, options, _supported_options(canonical, suite))
     if num_envs is not None and options.get("num_workers") is not None:
         resolve_num_workers(num_envs, options["num_workers"])
+    _check_robot_model(canonical, options)
 
 
 def make_env(
@@ -157,6 +167,7 @@ def make_env(
         # the others are at their neutral values (num_workers: None), which Playground has no use for
         playground_options = {key: value for key, value in options.items() if key in supported}
         return PlaygroundVecEnv(canonical, num_envs, seed, device, **playground_options)
+    _check_robot_model(canonical, options)
     from envs import humanoidbench
     from envs.gym_vec import GymVecEnv
 

@@ -94,6 +94,32 @@ def test_missing_menagerie_is_a_clear_error(monkeypatch):
         gym.make("HBLike-H1Walk-v0")
 
 
+@pytest.mark.parametrize("given", ["none", "no robot", "no scene"])
+def test_a_missing_robot_model_stops_before_the_workers_start(tmp_path, monkeypatch, given):
+    """With worker processes the envs are built in SubprocVecEnv's workers, where this error came
+    back as a worker's traceback and a ConnectionResetError; it is raised in the main process."""
+    import fast_td3
+
+    monkeypatch.delenv("MENAGERIE_PATH", raising=False)
+    menagerie = tmp_path / "menagerie"
+    if given == "none":
+        path_flags, message = [], "this task needs MuJoCo Menagerie's unitree_h1 model and no Menagerie path"
+    else:
+        (menagerie / ("unitree_h1" if given == "no scene" else "unitree_g1")).mkdir(parents=True)
+        path_flags = ["--menagerie-path", str(menagerie)]
+        message = (f"{menagerie / 'unitree_h1' / 'scene.xml'} does not exist" if given == "no scene" else
+                   f"--menagerie-path points to {menagerie}, which has no unitree_h1/ folder")
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as stop:
+        fast_td3.main(["--env", "HBLike-H1Walk-v0", "--num-envs", "2", "--num-workers", "2", "--device", "cpu",
+                       "--out", str(out), *path_flags])
+    assert stop.value.code.startswith(f"fast_td3.py: error: {message}")
+    assert not out.exists()
+    with pytest.raises(envs.EnvError, match="unitree_h1"):
+        envs.make_env("HBLike-H1Walk-v0", 2, 0, num_workers=2,
+                      menagerie_path=str(menagerie) if path_flags else None)
+
+
 def test_simulation_settings(task_envs):
     env = task_envs["HBLike-H1Walk-v0"]
     model, data = env.unwrapped.model, env.unwrapped.data

@@ -17,7 +17,6 @@ import mujoco
 import numpy as np
 
 from envs.hblike import robot
-from envs.menagerie import menagerie_dir, missing_message
 
 
 class H1Env(gym.Env):
@@ -32,14 +31,9 @@ class H1Env(gym.Env):
         width: int = 640,
         height: int = 480,
     ):
-        from envs import EnvError
-
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        menagerie = menagerie_dir(menagerie_path, robot.ROBOT)
-        if menagerie is None:
-            raise EnvError(missing_message(robot.ROBOT))
-        spec = robot.to_humanoidbench(robot.load_scene(menagerie))
+        spec = robot.to_humanoidbench(robot.load_scene(menagerie_path))
         self.edit_spec(spec)
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import mujoco
 
+from envs.menagerie import menagerie_dir, missing_message
+
 ROBOT = "unitree_h1"
 
 # HumanoidBench integrates at 500 Hz and acts at 50 Hz.
@@ -84,14 +86,23 @@ def gains_for(joint_name: str) -> ActuatorGains:
     return GAINS[group]
 
 
-def load_scene(menagerie: os.PathLike) -> mujoco.MjSpec:
-    """Menagerie's unitree_h1/scene.xml (robot + floor + "home" key) as an editable spec."""
+def scene_file(menagerie_path: str | os.PathLike | None) -> str:
+    """Menagerie's unitree_h1/scene.xml under ``menagerie_path`` (None: $MENAGERIE_PATH); EnvError
+    naming the fix when there is none (cheap: the envs module asks it before starting workers)."""
     from envs import EnvError
 
+    menagerie = menagerie_dir(menagerie_path, ROBOT)
+    if menagerie is None:
+        raise EnvError(missing_message(ROBOT))
     scene = os.path.join(menagerie, ROBOT, "scene.xml")
     if not os.path.isfile(scene):
         raise EnvError(f"{scene} does not exist; give a MuJoCo Menagerie checkout with {ROBOT}/scene.xml")
-    return mujoco.MjSpec.from_file(scene)
+    return scene
+
+
+def load_scene(menagerie_path: str | os.PathLike | None) -> mujoco.MjSpec:
+    """Menagerie's unitree_h1/scene.xml (robot + floor + "home" key) as an editable spec."""
+    return mujoco.MjSpec.from_file(scene_file(menagerie_path))
 
 
 def to_humanoidbench(spec: mujoco.MjSpec) -> mujoco.MjSpec:

@@ -61,6 +61,7 @@ from envs import EnvError, auto_num_workers, check_env_options, make_env, resolv
 
 ALGORITHM = "fast_sac"
 HPARAMS_PATH = Path(__file__).resolve().parent / "hparams.yaml"
+OTHER_SCRIPTS_PLAIN_KEYS: set[str] = set()  # plain keys of hparams.yaml that only other scripts read
 
 
 @dataclass(kw_only=True)
@@ -215,9 +216,14 @@ def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
     layers.append((f"tasks.{env_name}", spec.get("tasks", {}).get(env_name)))
     for where, layer in layers:
         layer = layer or {}
-        # plain keys belong to whichever scripts have a field of that name (fast_td3's std_min is
-        # not fast_sac's); within a layer this script's own section wins over them, wherever it stands
-        config.update({k: v for k, v in layer.items() if k in fields and k not in script_names})
+        # plain keys are every script's (but OTHER_SCRIPTS_PLAIN_KEYS), so one this script does not
+        # know is a typo; within a layer this script's own section wins over them, wherever it stands
+        plain = {key: value for key, value in layer.items() if key not in script_names}
+        unknown = sorted(set(plain) - fields - OTHER_SCRIPTS_PLAIN_KEYS)
+        if unknown:
+            raise ConfigError(f"{path.name}: {where} has keys {unknown} that {ALGORITHM}.py does not read; fix "
+                              "their spelling, or move a key of one script into that script's section")
+        config.update({key: value for key, value in plain.items() if key in fields})
         section = layer.get(ALGORITHM) or {}
         unknown = sorted(set(section) - fields)
         if unknown:

@@ -3,7 +3,8 @@
 # Layers, later wins:  defaults  ->  suites.<suite>  ->  tasks.<task>  ->  command line.
 # The suite of a task is "playground", "humanoidbench" (HBLike-*, h1hand-*-v0 and the other HumanoidBench ids) or "gymnasium".
 # Inside any layer, a mapping under a script's name (fast_td3, fast_sac, ppo) applies to that
-# script only; plain keys apply to every script that has a field of that name.
+# script only; plain keys apply to every script (save_buffer: fast_td3 and fast_sac only), so a
+# plain key that a script does not read stops it, as a misspelling.
 # Each key is documented in the Args dataclass of the script that reads it (`--help` shows it).
 #
 # Units: an *iteration* is one step of every env followed by the script's gradient updates.

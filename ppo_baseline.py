@@ -64,6 +64,7 @@ from envs import EnvError, auto_num_workers, check_env_options, make_env, resolv
 ALGORITHM = "ppo"
 SCRIPT = "ppo_baseline.py"
 HPARAMS_PATH = Path(__file__).resolve().parent / "hparams.yaml"
+OTHER_SCRIPTS_PLAIN_KEYS = {"save_buffer"}  # plain keys of hparams.yaml that only the off-policy scripts read
 
 
 @dataclass(kw_only=True)
@@ -200,9 +201,14 @@ def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
     layers.append((f"tasks.{env_name}", spec.get("tasks", {}).get(env_name)))
     for where, layer in layers:
         layer = layer or {}
-        # plain keys belong to whichever scripts have a field of that name; within a layer this
-        # script's own section wins over them, wherever it stands in the file
-        config.update({key: value for key, value in layer.items() if key in fields and key not in script_names})
+        # plain keys are every script's (but OTHER_SCRIPTS_PLAIN_KEYS), so one this script does not
+        # know is a typo; within a layer this script's own section wins over them, wherever it stands
+        plain = {key: value for key, value in layer.items() if key not in script_names}
+        unknown = sorted(set(plain) - fields - OTHER_SCRIPTS_PLAIN_KEYS)
+        if unknown:
+            raise ConfigError(f"{path.name}: {where} has keys {unknown} that {SCRIPT} does not read; fix "
+                              "their spelling, or move a key of one script into that script's section")
+        config.update({key: value for key, value in plain.items() if key in fields})
         own = layer.get(ALGORITHM) or {}
         unknown = sorted(set(own) - fields)
         if unknown:

@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+import pytest
 import yaml
 
 import fast_sac
@@ -24,11 +25,26 @@ def fields(module):
     return set(module.Args.__dataclass_fields__)
 
 
-def test_every_plain_key_is_a_field_of_some_script():
-    known = set().union(*(fields(m) for m in SCRIPTS.values()))
-    for where, layer in layers():
-        plain = {k for k in layer if k not in SCRIPTS}
-        assert plain <= known, f"{where}: {sorted(plain - known)} are read by no script"
+def test_every_plain_key_is_every_scripts_but_the_few_each_script_names():
+    """A plain key that a script does not read stops it (a typo), so a script lists the plain keys
+    only others read; the lists must be exactly what the file holds, neither short nor stale."""
+    plain = set().union(*({k for k in layer if k not in SCRIPTS} for _, layer in layers()))
+    for script, module in SCRIPTS.items():
+        assert module.OTHER_SCRIPTS_PLAIN_KEYS == plain - fields(module), script
+    assert ppo_baseline.OTHER_SCRIPTS_PLAIN_KEYS == {"save_buffer"}
+
+
+def test_a_misspelled_plain_key_stops_every_script(tmp_path):
+    spec = yaml.safe_load(yaml.safe_dump(SPEC))
+    spec["tasks"]["Pendulum-v1"]["gama"] = 0.5
+    path = tmp_path / "hparams.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    for script, module in SCRIPTS.items():
+        with pytest.raises(module.ConfigError) as raised:
+            module.load_layers("Pendulum-v1", "gymnasium", path)
+        name = "ppo_baseline" if script == "ppo" else script
+        assert str(raised.value) == (f"hparams.yaml: tasks.Pendulum-v1 has keys ['gama'] that {name}.py does not "
+                                     "read; fix their spelling, or move a key of one script into that script's section")
 
 
 def test_every_script_section_key_is_a_field_of_that_script():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -14,6 +15,8 @@ from envs import EnvError, auto_num_workers, check_env_options, resolve_num_work
 from envs.gym_vec import EnvGroup, GymVecEnv
 
 NUM_ENVS, SEED, EPISODE_LENGTH, STEPS = 4, 3, 12, 30
+# check_env_options also looks for the HBLike robot's model (tests/test_hblike.py checks that part)
+H1_MODEL = {"menagerie_path": str(Path(__file__).resolve().parents[2] / "shared" / "menagerie-standin")}
 # Envs 0 and 3 push hard and topple the pole within a few steps (termination); envs 1 and 2 barely
 # push and last until the 12-step limit (truncation): both kinds of end, at different steps, mixed
 # within a worker.
@@ -185,7 +188,7 @@ def test_a_num_workers_that_does_not_divide_num_envs_is_refused():
     with pytest.raises(EnvError) as error:
         check_env_options("HBLike-H1Walk-v0", num_envs=8, num_workers=3)
     assert str(error.value) == expected
-    check_env_options("HBLike-H1Walk-v0", num_envs=8, num_workers=4)
+    check_env_options("HBLike-H1Walk-v0", num_envs=8, num_workers=4, **H1_MODEL)
     with pytest.raises(EnvError, match=r"^--num-workers 7 does not divide --num-envs 720 .*; pass a divisor of 720, "):
         resolve_num_workers(720, 7)  # 720 has 30 divisors: too many to list
     with pytest.raises(EnvError) as error:
@@ -203,8 +206,8 @@ def test_playground_refuses_num_workers():
         _refuse_unsupported("playground", {"num_workers": 4}, _supported_options("T1JoystickFlatTerrain", "playground"))
     assert str(error.value) == "--num-workers 4 is not supported by playground envs; leave it at None"
     _refuse_unsupported("playground", {"num_workers": None}, _supported_options("T1JoystickFlatTerrain", "playground"))
-    for name in ("Pendulum-v1", "HBLike-H1Walk-v0"):
-        check_env_options(name, num_workers=2)
+    check_env_options("Pendulum-v1", num_workers=2)
+    check_env_options("HBLike-H1Walk-v0", num_workers=2, **H1_MODEL)
 
 
 class EnvsBuilt(Exception):

@@ -302,10 +302,15 @@ def validate(args: Args) -> None:
     check_env_options(args.env, num_envs=args.num_envs, **env_options_of(args))
     if args.out:  # a resume may continue its own run directory, never write into another run's
         existing = Path(args.out)
-        own_run = args.resume and existing.resolve() == Path(args.resume).resolve().parent.parent
+        own_run = args.resume and existing.resolve() == run_dir_of(args.resume)
         if not own_run and ((existing / "metrics.csv").exists() or any((existing / "checkpoints").glob("*.pt"))):
             raise ConfigError(f"--out {args.out} already holds a run; continue it with --resume "
                               f"{existing / 'checkpoints'}/<checkpoint>.pt, or pass a new --out")
+
+
+def run_dir_of(checkpoint_path: str | Path) -> Path:
+    """The run directory a checkpoint belongs to: checkpoints are written to <run>/checkpoints/."""
+    return Path(checkpoint_path).resolve().parent.parent
 
 
 def load_checkpoint(path: str | Path) -> dict:
@@ -895,7 +900,7 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
             torch.compiler.cudagraph_mark_step_begin()
 
     run_dir = Path(args.out) if args.out else (
-        Path(args.resume).resolve().parent.parent if args.resume
+        run_dir_of(args.resume) if args.resume
         else Path("runs") / f"{args.env}__{ALGORITHM}__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
     )
     (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)

@@ -134,14 +134,22 @@ def _check_robot_model(canonical: str, options: dict[str, Any]) -> None:
         robot.scene_file(options.get("menagerie_path"))
 
 
+def _checked(name: str, options: dict[str, Any]) -> tuple[str, str, set[str]]:
+    """(canonical name, suite, supported options) of task ``name``, after refusing an unknown task,
+    an option its suite cannot honour and a missing robot model."""
+    canonical, suite = resolve_env(name)
+    supported = _supported_options(canonical, suite)
+    _refuse_unsupported(suite, options, supported)
+    _check_robot_model(canonical, options)
+    return canonical, suite, supported
+
+
 def check_env_options(name: str, *, num_envs: int | None = None, **options: Any) -> None:
     """Raises EnvError for an unknown task, an option its suite cannot honour or a missing robot model
     (cheap: no env built); given ``num_envs``, also for a ``num_workers`` that does not divide it."""
-    canonical, suite = resolve_env(name)
-    _refuse_unsupported(suite, options, _supported_options(canonical, suite))
+    _checked(name, options)
     if num_envs is not None and options.get("num_workers") is not None:
         resolve_num_workers(num_envs, options["num_workers"])
-    _check_robot_model(canonical, options)
 
 
 def make_env(
@@ -158,16 +166,13 @@ def make_env(
     ``render=True`` asks for an env whose ``render()`` works (CPU suites must create their
     simulators with a renderer); options are those of NEUTRAL_OPTIONS.
     """
-    canonical, suite = resolve_env(name)
-    supported = _supported_options(canonical, suite)
-    _refuse_unsupported(suite, options, supported)
+    canonical, suite, supported = _checked(name, options)
     if suite == "playground":
         from envs.playground import PlaygroundVecEnv
 
         # the others are at their neutral values (num_workers: None), which Playground has no use for
         playground_options = {key: value for key, value in options.items() if key in supported}
         return PlaygroundVecEnv(canonical, num_envs, seed, device, **playground_options)
-    _check_robot_model(canonical, options)
     from envs import humanoidbench
     from envs.gym_vec import GymVecEnv
 

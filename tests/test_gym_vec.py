@@ -186,7 +186,7 @@ def test_a_num_workers_that_does_not_divide_num_envs_is_refused():
         envs.make_env("Pendulum-v1", 8, 0, num_workers=3)
     assert str(error.value) == expected
     with pytest.raises(EnvError) as error:
-        check_env_options("HBLike-H1Walk-v0", num_envs=8, num_workers=3)
+        check_env_options("HBLike-H1Walk-v0", num_envs=8, num_workers=3, **H1_MODEL)
     assert str(error.value) == expected
     check_env_options("HBLike-H1Walk-v0", num_envs=8, num_workers=4, **H1_MODEL)
     with pytest.raises(EnvError, match=r"^--num-workers 7 does not divide --num-envs 720 .*; pass a divisor of 720, "):

@@ -14,6 +14,7 @@ linearly onto the env's Box.
 
 from __future__ import annotations
 
+import atexit
 import signal
 from collections.abc import Callable, Sequence
 
@@ -157,6 +158,11 @@ class GymVecEnv(VecEnv):
             k = self.envs_per_worker
             groups = [_make_group(thunks[i * k:(i + 1) * k], seed + i * k) for i in range(self.num_workers)]
             self.envs = SubprocVecEnv(groups)
+            # The workers ignore SIGTERM (above), so multiprocessing's exit handler, which terminates
+            # daemon children and then joins them, would wait for them forever whenever the main
+            # process ends without close() (an uncaught exception). Registered after multiprocessing's
+            # own handler, this one runs first and closes them.
+            atexit.register(self.envs.close)
             obs_space = self.envs.get_attr("single_observation_space", indices=[0])[0]
             space = self.envs.get_attr("single_action_space", indices=[0])[0]
         else:
@@ -229,4 +235,5 @@ class GymVecEnv(VecEnv):
         return np.asarray(frame, dtype=np.uint8)
 
     def close(self) -> None:
+        atexit.unregister(self.envs.close)
         self.envs.close()

@@ -233,3 +233,22 @@ def test_scripts_give_eval_envs_the_auto_rule_capped_by_num_workers(script, monk
         with pytest.raises(EnvsBuilt):
             module.train(args)
         assert calls == expected, flags
+
+
+def test_a_process_that_dies_without_closing_its_worker_envs_still_exits():
+    # The workers ignore SIGTERM (so that a stop signal reaches the training script first), which
+    # once made multiprocessing's exit handler wait for them forever after any uncaught exception.
+    import subprocess
+    import sys
+
+    code = ("from envs.gym_vec import GymVecEnv\n"
+            "venv = GymVecEnv('Pendulum-v1', 2, 0, num_workers=2)\n"
+            "venv.reset()\n"
+            "raise SystemExit('died with the envs open')\n")
+    repo = Path(__file__).resolve().parents[1]
+    try:
+        finished = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True, text=True,
+                                  timeout=60)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the process hung at exit, waiting for its worker processes")
+    assert (finished.returncode, finished.stderr.strip().splitlines()[-1]) == (1, "died with the envs open")

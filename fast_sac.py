@@ -317,6 +317,10 @@ def validate(args: Args) -> None:
     check_env_options(args.env, num_envs=args.num_envs, **env_options_of(args))
     if args.out:  # a resume may continue its own run directory, never write into another run's
         existing = Path(args.out)
+        nearest = next(p for p in (existing.absolute(), *existing.absolute().parents) if p.exists())
+        if not (nearest.is_dir() and os.access(nearest, os.W_OK | os.X_OK)):
+            raise ConfigError(f"--out {args.out} cannot be created: {nearest} is not a writable directory; "
+                              "pass another --out")
         own_run = args.resume and existing.resolve() == run_dir_of(args.resume)
         if not own_run and ((existing / "metrics.csv").exists() or any((existing / "checkpoints").glob("*.pt"))):
             raise ConfigError(f"--out {args.out} already holds a run; continue it with --resume "

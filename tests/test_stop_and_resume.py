@@ -205,6 +205,18 @@ def test_a_fresh_run_into_a_directory_that_holds_a_run_is_refused(tmp_path, caps
 
 
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_an_out_that_cannot_be_created_is_refused_before_the_envs_start(tmp_path, module, tiny, per_iteration):
+    # it used to surface as mkdir's traceback once the envs were built
+    blocker = tmp_path / "results.txt"
+    blocker.write_text("a file, not a directory")
+    with pytest.raises(SystemExit) as stop:
+        module.main(["--env", "Pendulum-v1", "--out", str(blocker / "run"), *tiny])
+    assert stop.value.code == (f"{module.__name__}.py: error: --out {blocker / 'run'} cannot be created: {blocker} "
+                               "is not a writable directory; pass another --out")
+    assert blocker.read_text() == "a file, not a directory"
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
 def test_a_moved_run_resumes_where_it_now_is_and_never_into_another_run(tmp_path, capsys, module, tiny,
                                                                          per_iteration):
     """The checkpoint's config names the --out it was written to; a resume of a copy must not go

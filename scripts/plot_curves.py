@@ -19,6 +19,7 @@ import argparse
 import csv
 import json
 import math
+import typing
 from pathlib import Path
 
 import numpy as np
@@ -27,31 +28,67 @@ import numpy as np
 AXES = {"time": ("wall_time_s", "time", "wall-clock time (s)"), "steps": ("env_steps", "env_step", "environment steps")}
 
 
+def fail(message: str) -> typing.NoReturn:
+    raise SystemExit(f"plot_curves.py: error: {message}")
+
+
 def reference_curves(path: Path, task: str) -> dict[str, dict[str, list[float]]]:
     """The report's curves for ``task``, by algorithm."""
-    with open(path) as f:
-        data = json.load(f)
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except OSError as error:
+        fail(f"cannot read --reference {path}: {error.strerror}; pass one of the report's paper_curves/*.json")
+    except json.JSONDecodeError as error:
+        fail(f"--reference {path} is not JSON ({error}); pass one of the report's paper_curves/*.json")
+    if not isinstance(data, dict):
+        fail(f"--reference {path} is not a {{task: curves}} file; pass one of the report's paper_curves/*.json")
     if task not in data:
-        raise SystemExit(f"plot_curves.py: error: {path} has no task {task!r}; it has {', '.join(sorted(data))}")
+        fail(f"{path} has no task {task!r}; it has {', '.join(sorted(data))}")
     entry = data[task]
-    return {"FastTD3": entry} if "return" in entry else entry
+    curves = {"FastTD3": entry} if isinstance(entry, dict) and "return" in entry else entry
+    if not (isinstance(curves, dict) and all(isinstance(curve, dict) and {"time", "env_step", "return"} <= set(curve)
+                                             for curve in curves.values())):
+        fail(f"{path}: {task} does not hold curves (time, env_step and return lists); pass one of the report's "
+             "paper_curves/*.json")
+    return curves
 
 
 def run_curve(path: Path) -> dict[str, list[float]]:
-    """A run's evaluation rows as a curve: (time, env_step, return)."""
+    """A run's evaluation rows as a curve: (time, env_step, return). Rows cut short (a crash, or a
+    copy of a metrics.csv that was being written) are skipped with a notice."""
     curve: dict[str, list[float]] = {"time": [], "env_step": [], "return": []}
-    with open(path) as f:
-        for row in csv.DictReader(f):
-            value = float(row.get("eval_return") or "nan")
-            if math.isfinite(value):
-                curve["time"].append(float(row["wall_time_s"]))
-                curve["env_step"].append(float(row["env_steps"]))
-                curve["return"].append(value)
+    try:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            missing = sorted({"env_steps", "wall_time_s", "eval_return"} - set(reader.fieldnames or []))
+            rows = list(reader)
+    except OSError as error:
+        fail(f"cannot read --run {path}: {error.strerror}; pass a run's metrics.csv")
+    if missing:
+        fail(f"{path} lacks the columns {', '.join(missing)}; pass a metrics.csv of fast_td3.py, fast_sac.py or "
+             "ppo_baseline.py")
+    unreadable = 0
+    for row in rows:
+        try:  # DictReader fills a short row's missing fields with None and files a long row's extras under None
+            if None in row or None in row.values():
+                raise ValueError
+            value = float(row["eval_return"] or "nan")
+            time, steps = float(row["wall_time_s"]), float(row["env_steps"])
+        except ValueError:
+            unreadable += 1
+            continue
+        if math.isfinite(value):
+            curve["time"].append(time)
+            curve["env_step"].append(steps)
+            curve["return"].append(value)
+    if unreadable:
+        print(f"plot_curves.py: {path}: skipped {unreadable} unreadable rows (cut short by a crash or a copy "
+              "mid-write?)")
     if not curve["return"]:
-        raise SystemExit(f"plot_curves.py: error: {path} has no evaluation rows (eval_return is empty in every row)")
+        fail(f"{path} has no evaluation rows (eval_return is empty in every row)")
     if any(later < earlier for earlier, later in zip(curve["env_step"], curve["env_step"][1:])):
-        raise SystemExit(f"plot_curves.py: error: {path}: env_steps goes backwards (two runs in one file?); "
-                         "keep one run per metrics.csv")
+        fail(f"{path}: env_steps goes backwards (two runs in one file?); keep one run per metrics.csv")
     return curve
 
 
@@ -76,6 +113,19 @@ def main(argv: list[str] | None = None) -> dict[str, list[float]]:
     for spec in args.run:
         if "=" not in spec:
             parser.error(f"--run {spec!r}: write LABEL=PATH, for example FastTD3=runs/t1/metrics.csv")
+    labels = [spec.split("=", 1)[0] for spec in args.run]
+    if len(set(labels)) < len(labels):
+        parser.error(f"--run labels must differ (each is a curve's name); {labels} repeats one")
+    if args.out is not None:  # checked before any reading, so a typo costs nothing
+        from matplotlib.backend_bases import FigureCanvasBase
+
+        formats = FigureCanvasBase.get_supported_filetypes()
+        if args.out.suffix.lstrip(".").lower() not in formats:
+            endings = ", ".join("." + ending for ending in sorted(formats))
+            parser.error(f"--out {args.out}: the file name must end in one of {endings}")
+        folder = args.out.absolute().parent
+        if not folder.is_dir():
+            parser.error(f"--out {args.out}: {folder} is not a directory; create it or pass another --out")
 
     _, key, label = AXES[args.x]
     curves = {f"report: {name}": curve for name, curve in reference_curves(args.reference, args.task).items()}

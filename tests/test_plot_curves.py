@@ -4,6 +4,7 @@ import csv
 import importlib.util
 import json
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -69,3 +70,40 @@ def test_a_single_algorithm_file_and_bad_input_are_named(files, tmp_path):
                           for s, t in ((10, 1.0), (20, 2.0), (10, 1.0))])
     with pytest.raises(SystemExit, match=r"env_steps goes backwards \(two runs in one file\?\)"):
         plot_curves.main(["--reference", str(reference), "--task", "Task", "--run", f"x={twice}"])
+
+
+def test_a_row_cut_short_is_skipped_and_unreadable_files_are_named(files, tmp_path, capsys):
+    reference, metrics = files
+    torn = tmp_path / "torn.csv"
+    # a crash (or a copy of a metrics.csv being written) cut the last row inside eval_return
+    torn.write_text(metrics.read_text() + "1600000,200.0,-96")
+    readings = plot_curves.main(["--reference", str(reference), "--task", "Task", "--run", f"ours={torn}",
+                                 "--at", "150", "200"])
+    assert readings["ours"][0] == 20.0 and math.isnan(readings["ours"][1])  # the torn -96 is not a point
+    assert f"{torn}: skipped 1 unreadable rows" in capsys.readouterr().out
+    cases = {  # (file content, message)
+        "not_json.json": ("time,return\n", "is not JSON"),
+        "a_list.json": ("[1, 2]", "is not a {task: curves} file"),
+        "no_curves.json": ('{"Task": {"FastTD3": [1]}}', "Task does not hold curves"),
+    }
+    for name, (content, message) in cases.items():
+        (tmp_path / name).write_text(content)
+        with pytest.raises(SystemExit, match=re.escape(message)):
+            plot_curves.main(["--reference", str(tmp_path / name), "--task", "Task"])
+    with pytest.raises(SystemExit, match=re.escape("cannot read --reference")):
+        plot_curves.main(["--reference", str(tmp_path / "missing.json"), "--task", "Task"])
+    (tmp_path / "other.csv").write_text("step,return\n1,2\n")
+    with pytest.raises(SystemExit, match=re.escape("lacks the columns env_steps, eval_return, wall_time_s")):
+        plot_curves.main(["--reference", str(reference), "--task", "Task", "--run", f"x={tmp_path / 'other.csv'}"])
+
+
+def test_repeated_labels_and_an_unwritable_image_are_refused_before_reading(files, tmp_path, capsys):
+    reference, metrics = files
+    for argv, message in (
+        (["--run", f"a={metrics}", "--run", f"a={metrics}"], "--run labels must differ"),
+        (["--out", str(tmp_path / "plot.pngg")], "the file name must end in one of"),
+        (["--out", str(tmp_path / "no" / "plot.png")], "is not a directory; create it or pass another --out"),
+    ):
+        with pytest.raises(SystemExit):
+            plot_curves.main(["--reference", str(tmp_path / "never_read.json"), "--task", "Task", *argv])
+        assert message in capsys.readouterr().err

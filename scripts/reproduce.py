@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import math
 import signal
 import subprocess
 import sys
@@ -74,6 +75,17 @@ def run(command: list[str]) -> int:
     return 128 + received[0] if received and status == 0 else status
 
 
+def load_script(name: str):
+    """scripts/plot_curves.py or an algorithm file, imported as a module."""
+    path = REPO / "scripts" / f"{name}.py" if name == "plot_curves" else REPO / f"{name}.py"
+    # under a name of its own, so that it never replaces a module the caller imported
+    spec = importlib.util.spec_from_file_location(f"reproduce_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses (and tyro) look a class's module up there
+    spec.loader.exec_module(module)
+    return module
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     extra = argv[argv.index("--") + 1:] if "--" in argv else []
@@ -87,9 +99,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--task", default=None, help="the task's name in --reference (default: --env's canonical name)")
     parser.add_argument("--at", type=float, nargs="*", default=None, help="times to read the curves off at")
     args = parser.parse_args(argv)
-    if args.budget_s <= 0:
-        parser.error(f"--budget-s must be positive, got {args.budget_s:g}")
+    if not (math.isfinite(args.budget_s) and args.budget_s > 0):
+        parser.error(f"--budget-s must be a positive number of seconds, got {args.budget_s:g}")
 
+    # Everything that can be refused is refused before the first script trains, not after the budget.
+    from envs import EnvError, resolve_env
+
+    plot_curves = None
+    if args.reference is not None:
+        plot_curves = load_script("plot_curves")
+        try:
+            task = args.task or resolve_env(args.env)[0]
+        except EnvError as error:
+            parser.error(str(error))
+        plot_curves.reference_curves(args.reference, task)  # stops with its message; pass --task to match
+        import matplotlib  # noqa: F401  (the plot needs it)
+    commands = {}
     for script in args.scripts:
         run_dir = args.out / script
         if (run_dir / "metrics.csv").exists() and not any((run_dir / "checkpoints").glob("*.pt")):
@@ -97,26 +122,36 @@ def main(argv: list[str] | None = None) -> int:
             aside = run_dir.with_name(f"{script}.abandoned-{time.strftime('%Y%m%d-%H%M%S')}")
             run_dir.rename(aside)
             print(f"reproduce: {script} has no checkpoint to resume from; moved it to {aside}, starting again")
-        command = command_for(script, run_dir, args.env, args.budget_s, extra)
+        commands[script] = command = command_for(script, run_dir, args.env, args.budget_s, extra)
+        if command is not None and "--env" in command:  # a fresh start: its flags are parsed here first
+            module = load_script(script)
+            try:
+                module.parse_args(command[2:])
+            except (module.ConfigError, EnvError) as error:
+                print(f"reproduce: {script}.py: error: {error}", file=sys.stderr)
+                return 2
+            except SystemExit as stop:  # an unknown or malformed flag, reported by the script's parser
+                return stop.code if isinstance(stop.code, int) else 2
+
+    for script, command in commands.items():
         if command is None:
             print(f"reproduce: {script} is done ({args.out / script / 'checkpoints' / 'final.pt'})")
             continue
         print(f"reproduce: {' '.join(command[1:])}", flush=True)
         status = run(command)
-        if status != 0:
+        if status in (128 + signal.SIGTERM, 128 + signal.SIGINT):
             print(f"reproduce: {script} stopped (exit status {status}); run the same command again to continue")
             return status
+        if status != 0:
+            print(f"reproduce: {script} failed (exit status {status}); fix the error above, then run the same "
+                  "command again (finished scripts are skipped)")
+            return status
 
-    if args.reference is not None:
-        from envs import resolve_env
-
-        spec = importlib.util.spec_from_file_location("plot_curves", REPO / "scripts" / "plot_curves.py")
-        plot_curves = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(plot_curves)
+    if plot_curves is not None:
         runs = [f"{LABELS[s]} (here)={args.out / s / 'metrics.csv'}" for s in args.scripts]
         at = args.at if args.at is not None else [args.budget_s / 2, args.budget_s]
-        plot_curves.main(["--reference", str(args.reference), "--task", args.task or resolve_env(args.env)[0],
-                          *[f"--run={r}" for r in runs], "--at", *map(str, at), "--out", str(args.out / "curves.png")])
+        plot_curves.main(["--reference", str(args.reference), "--task", task, *[f"--run={r}" for r in runs],
+                          "--at", *map(str, at), "--out", str(args.out / "curves.png")])
     return 0
 
 

@@ -10,6 +10,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "reproduce.py"
 spec = importlib.util.spec_from_file_location("reproduce", SCRIPT)
 reproduce = importlib.util.module_from_spec(spec)
@@ -94,3 +96,18 @@ def test_a_run_without_any_checkpoint_is_moved_aside_and_started_again(tmp_path,
     assert (aside / "metrics.csv").read_text() == "env_steps,wall_time_s\n4,1.0\n"  # kept, untouched
     assert f"reproduce: fast_td3 has no checkpoint to resume from; moved it to {aside}" in capsys.readouterr().out
     assert (out / "fast_td3" / "checkpoints" / "final.pt").exists()
+
+
+def test_bad_flags_and_a_task_missing_from_the_reference_stop_before_any_training(tmp_path, capsys):
+    out = tmp_path / "repro"
+    base = ["--env", "Pendulum-v1", "--budget-s", "60", "--out", str(out), "--scripts", "fast_td3", "ppo_baseline"]
+    # ppo_baseline.py has no --batch-size: it used to be refused after fast_td3 had trained for the budget
+    assert reproduce.main([*base, "--", *COMMON, "--batch-size", "64"]) == 2
+    assert "Unrecognized options: --batch-size" in capsys.readouterr().err
+    assert reproduce.main([*base, "--", *COMMON, "--v-min", "5", "--v-max", "1"]) == 2
+    assert "reproduce: fast_td3.py: error: --v-min (5.0) must be below --v-max (1.0)" in capsys.readouterr().err
+    reference = tmp_path / "ref.json"
+    reference.write_text(json.dumps({"h1hand_walk": {"time": [0], "env_step": [0], "return": [0.0]}}))
+    with pytest.raises(SystemExit, match=r"has no task 'Pendulum-v1'; it has h1hand_walk"):
+        reproduce.main([*base, "--reference", str(reference), "--", *COMMON])
+    assert not out.exists()

@@ -263,6 +263,7 @@ def env_options_of(args: Args) -> dict:
 def validate(args: Args) -> None:
     """Impossible values, each with the fix."""
     checks = [
+        (0 <= args.seed < 2**32, f"--seed must be in [0, 2**32), got {args.seed}"),
         (args.num_envs > 0, f"--num-envs must be positive, got {args.num_envs}"),
         (args.num_eval_envs > 0, f"--num-eval-envs must be positive, got {args.num_eval_envs}"),
         (args.total_steps >= args.num_envs, "--total-steps must cover at least one iteration (>= num_envs)"),
@@ -285,6 +286,10 @@ def validate(args: Args) -> None:
         (0.0 <= args.std_min <= args.std_max, "need 0 <= --std-min <= --std-max"),
         (min(args.critic_lr, args.actor_lr, args.critic_lr_end, args.actor_lr_end) >= 0, "learning rates must be >= 0"),
         (len(args.actor_hidden_dims) > 0 and len(args.critic_hidden_dims) > 0, "hidden dims must not be empty"),
+        (min(args.actor_hidden_dims + args.critic_hidden_dims, default=1) > 0, "hidden dims must be positive"),
+        (args.weight_decay >= 0, f"--weight-decay must be >= 0, got {args.weight_decay}"),
+        (args.max_grad_norm >= 0, f"--max-grad-norm must be >= 0 (0: no clipping), got {args.max_grad_norm}"),
+        (args.actor_init_scale >= 0, f"--actor-init-scale must be >= 0, got {args.actor_init_scale}"),
         (min(args.log_interval, args.eval_interval, args.save_interval, args.render_interval) >= 0,
          "intervals must be >= 0"),
     ]
@@ -307,7 +312,8 @@ def validate(args: Args) -> None:
 
 
 # What the networks' and normalisers' shapes depend on: a resumed run must keep them.
-FIXED_ON_RESUME = ("env", "actor_hidden_dims", "critic_hidden_dims", "num_atoms", "v_min", "v_max")
+FIXED_ON_RESUME = ("env", "actor_hidden_dims", "critic_hidden_dims", "num_atoms", "v_min", "v_max",
+                   "obs_normalization")
 
 
 def run_dir_of(checkpoint_path: str | Path) -> Path:

@@ -265,6 +265,7 @@ def validate(args: Args) -> None:
     """Impossible values, each with the fix."""
     rollout = args.num_envs * args.num_steps_per_env
     checks = [
+        (0 <= args.seed < 2**32, f"--seed must be in [0, 2**32), got {args.seed}"),
         (args.num_envs > 0, f"--num-envs must be positive, got {args.num_envs}"),
         (args.num_eval_envs > 0, f"--num-eval-envs must be positive, got {args.num_eval_envs}"),
         (args.num_steps_per_env >= 1, f"--num-steps-per-env must be at least 1, got {args.num_steps_per_env}"),
@@ -273,9 +274,10 @@ def validate(args: Args) -> None:
          f"(num_envs x num_steps_per_env = {rollout})"),
         (args.max_wall_time_s >= 0, f"--max-wall-time-s must be >= 0 (0: no limit), got {args.max_wall_time_s}"),
         (args.num_epochs >= 1, f"--num-epochs must be at least 1, got {args.num_epochs}"),
-        (1 <= args.num_minibatches <= rollout,
-         f"--num-minibatches must be between 1 and the rollout's {rollout} transitions "
-         f"(num_envs x num_steps_per_env), got {args.num_minibatches}"),
+        (1 <= args.num_minibatches <= rollout // 2,
+         f"--num-minibatches must be between 1 and {rollout // 2}: each minibatch needs at least 2 of the "
+         f"rollout's {rollout} transitions (num_envs x num_steps_per_env) to normalise its advantages, "
+         f"got {args.num_minibatches}"),
         (0.0 < args.gamma <= 1.0, f"--gamma must be in (0, 1], got {args.gamma}"),
         (0.0 <= args.gae_lambda <= 1.0, f"--gae-lambda must be in [0, 1], got {args.gae_lambda}"),
         (args.learning_rate > 0, f"--learning-rate must be positive, got {args.learning_rate}"),

@@ -140,6 +140,9 @@ def _checked(name: str, options: dict[str, Any]) -> tuple[str, str, set[str]]:
     canonical, suite = resolve_env(name)
     supported = _supported_options(canonical, suite)
     _refuse_unsupported(suite, options, supported)
+    episode_length = options.get("episode_length")
+    if episode_length is not None and episode_length < 1:
+        raise EnvError(f"--episode-length must be positive (or unset for the task's own), got {episode_length}")
     _check_robot_model(canonical, options)
     return canonical, suite, supported
 

@@ -345,6 +345,12 @@ def run_bad(argv, capsys):
         (["--alpha-lr", "-1"], "learning rates must be >= 0"),
         (["--max-wall-time-s", "-1"], "--max-wall-time-s must be >= 0 (0: no limit), got -1.0"),
         (["--domain-randomization"], "--domain-randomization True is not supported by gymnasium envs"),
+        (["--seed", "-1"], "--seed must be in [0, 2**32), got -1"),
+        (["--episode-length", "0"], "--episode-length must be positive (or unset for the task's own), got 0"),
+        (["--critic-hidden-dims", "-3", "4"], "hidden dims must be positive"),
+        (["--weight-decay", "-1"], "--weight-decay must be >= 0, got -1.0"),
+        (["--max-grad-norm", "-1"], "--max-grad-norm must be >= 0 (0: no clipping), got -1.0"),
+        (["--actor-init-scale", "-1"], "--actor-init-scale must be >= 0, got -1.0"),
         (["--num-workers", "3"], "--num-workers 3 does not divide --num-envs 4 (every worker steps the same number"),
     ],
 )
@@ -395,6 +401,9 @@ def test_resume_refuses_a_different_env_or_architecture(tmp_path, capsys):
     assert text.startswith("fast_sac.py: error: --critic-hidden-dims cannot change on resume (the checkpoint has ")
     text = run_bad(["--resume", str(path), "--env", "HalfCheetah-v5"], capsys)
     assert text.startswith("fast_sac.py: error: --env cannot change on resume")
+    text = run_bad(["--resume", str(path), "--obs-normalization" if not args.obs_normalization
+                    else "--no-obs-normalization"], capsys)
+    assert text.startswith("fast_sac.py: error: --obs-normalization cannot change on resume")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["final.pt"]
 
 

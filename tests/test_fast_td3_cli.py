@@ -79,6 +79,12 @@ def run_bad(argv, capsys):
         (["--num-steps", "0"], "--num-steps must be at least 1, got 0"),
         (["--max-wall-time-s", "-1"], "--max-wall-time-s must be >= 0 (0: no limit), got -1.0"),
         (["--domain-randomization"], "--domain-randomization True is not supported by gymnasium envs"),
+        (["--seed", "-1"], "--seed must be in [0, 2**32), got -1"),
+        (["--episode-length", "0"], "--episode-length must be positive (or unset for the task's own), got 0"),
+        (["--critic-hidden-dims", "-3", "4"], "hidden dims must be positive"),
+        (["--weight-decay", "-1"], "--weight-decay must be >= 0, got -1.0"),
+        (["--max-grad-norm", "-1"], "--max-grad-norm must be >= 0 (0: no clipping), got -1.0"),
+        (["--actor-init-scale", "-1"], "--actor-init-scale must be >= 0, got -1.0"),
         (["--num-workers", "3"], "--num-workers 3 does not divide --num-envs 4 (every worker steps the same number"),
     ],
 )
@@ -146,6 +152,9 @@ def test_resume_refuses_a_different_architecture_and_accepts_more_envs(tmp_path,
     text = run_bad(["--resume", checkpoint, "--critic-hidden-dims", "32"], capsys)
     assert text == ("fast_td3.py: error: --critic-hidden-dims cannot change on resume (the checkpoint has [16]); "
                     "start a new run instead")
+    # the networks learnt on normalised observations: raw ones would be nonsense to them
+    text = run_bad(["--resume", checkpoint, "--no-obs-normalization"], capsys)
+    assert text.startswith("fast_td3.py: error: --obs-normalization cannot change on resume")
     row = fast_td3.main(["--resume", checkpoint, "--num-envs", "4", "--total-steps", "200", "--save-buffer", "never"])
     assert row["env_steps"] == 200 and row["iteration"] == 75  # 50 iterations of 2 envs, then 25 of 4
     assert ("replay buffer not restored (its obs has shape (2, 50, 3), this run's (4, 50, 3)): it refills from empty"

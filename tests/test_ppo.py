@@ -317,7 +317,11 @@ def run_bad(argv, capsys):
         (["--num-envs", "0"], "--num-envs must be positive, got 0"),
         (["--total-steps", "100"], "--total-steps 100 must cover at least one rollout "
                                    "(num_envs x num_steps_per_env = 128)"),
-        (["--num-minibatches", "200"], "--num-minibatches must be between 1 and the rollout's 128 transitions"),
+        # a minibatch of one transition made every weight NaN (its advantages' std)
+        (["--num-minibatches", "100"], "--num-minibatches must be between 1 and 64: each minibatch needs at least 2 "
+                                       "of the rollout's 128 transitions"),
+        (["--seed", "-1"], "--seed must be in [0, 2**32), got -1"),
+        (["--episode-length", "0"], "--episode-length must be positive (or unset for the task's own), got 0"),
         (["--schedule", "adaptive", "--learning-rate", "0.1"],
          "--learning-rate 0.1 must lie in [--min-lr, --max-lr] = [1e-05, 0.01] for the adaptive schedule"),
         (["--gae-lambda", "1.5"], "--gae-lambda must be in [0, 1], got 1.5"),

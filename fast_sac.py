@@ -887,9 +887,16 @@ class FastSAC(nn.Module):
             optimizer = getattr(self, name)
             device = optimizer.param_groups[0]["lr"].device
             optimizer.load_state_dict(state[name])
-            # load_state_dict keeps the saved lr tensor (on the CPU); the update reads it on the device
+            # load_state_dict keeps the saved lr tensor (on the CPU); the update reads it on the device.
+            # The actor's and critic's lr is the schedule's (rewritten every iteration); the temperature's
+            # lr and the weight decay are this run's, so that flags given with --resume take effect (the
+            # state brings Adam's moments).
             for group in optimizer.param_groups:
-                group["lr"] = torch.as_tensor(group["lr"], device=device).clone()
+                if name == "alpha_optimizer":
+                    group["lr"] = torch.tensor(self.args.alpha_lr, device=device)
+                else:
+                    group["lr"] = torch.as_tensor(group["lr"], device=device).clone()
+                    group["weight_decay"] = self.args.weight_decay
 
 
 # Update metrics, each a column of metrics.csv from the first row on (NaN until it exists):

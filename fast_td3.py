@@ -790,9 +790,12 @@ class FastTD3(nn.Module):
         for name, optimizer in (("critic_optimizer", self.critic_optimizer), ("actor_optimizer", self.actor_optimizer)):
             device = optimizer.param_groups[0]["lr"].device
             optimizer.load_state_dict(state[name])
-            # load_state_dict keeps the saved lr tensor (on the CPU); the update reads it on the device
+            # load_state_dict keeps the saved lr tensor (on the CPU); the update reads it on the device.
+            # The lr is the schedule's (rewritten every iteration); the weight decay is this run's, so
+            # that --weight-decay given with --resume takes effect (the state brings Adam's moments).
             for group in optimizer.param_groups:
                 group["lr"] = torch.as_tensor(group["lr"], device=device).clone()
+                group["weight_decay"] = self.args.weight_decay
 
 
 # ----------------------------------------------------------------------------------------------

@@ -697,9 +697,12 @@ class PPO(nn.Module):
     def load_full_state(self, state: dict) -> None:
         self.load_state_dict(state["modules"])
         self.optimizer.load_state_dict(state["optimizer"])
-        # the saved lr (a tensor, loaded onto the CPU) becomes a device tensor again
+        # The saved lr (a tensor, loaded onto the CPU) becomes a device tensor again. Only the adaptive
+        # schedule's is state to carry on; a fixed one is this run's, so that --learning-rate given with
+        # --resume takes effect (the linear schedule sets it every iteration).
         for group in self.optimizer.param_groups:
-            group["lr"] = torch.tensor(float(group["lr"]), device=self.device)
+            lr = float(group["lr"]) if self.args.schedule == "adaptive" else self.args.learning_rate
+            group["lr"] = torch.tensor(lr, device=self.device)
 
 
 # ----------------------------------------------------------------------------------------------

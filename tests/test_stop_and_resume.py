@@ -266,3 +266,29 @@ def test_a_torn_metrics_file_is_repaired_on_resume(tmp_path, capsys):
     fast_td3.main(["--resume", str(out / "checkpoints" / "final.pt"), "--total-steps", "12"])
     assert "metrics.csv: dropped 2 unreadable rows (torn by a crash?)" in capsys.readouterr().out
     assert env_steps_column(out / "metrics.csv") == [4, 8, 12]
+
+
+# (flags of the first run, flags given with --resume, what the resumed run's final.pt must hold)
+OPTIMISER_FLAGS = {
+    "fast_td3": (["--weight-decay", "0.1"], ["--weight-decay", "0.0"],
+                 lambda agent: [agent[name]["param_groups"][0]["weight_decay"]
+                                for name in ("critic_optimizer", "actor_optimizer")] == [0.0, 0.0]),
+    "fast_sac": (["--weight-decay", "0.1", "--alpha-lr", "0.0003"], ["--weight-decay", "0.0", "--alpha-lr", "0.5"],
+                 lambda agent: [agent[name]["param_groups"][0]["weight_decay"]
+                                for name in ("critic_optimizer", "actor_optimizer")] == [0.0, 0.0]
+                 and float(agent["alpha_optimizer"]["param_groups"][0]["lr"]) == 0.5),
+    "ppo_baseline": (["--schedule", "fixed", "--learning-rate", "0.001"], ["--learning-rate", "1e-05"],
+                     lambda agent: float(agent["optimizer"]["param_groups"][0]["lr"]) == pytest.approx(1e-5)),
+}
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_optimiser_flags_given_with_resume_take_effect(tmp_path, module, tiny, per_iteration):
+    """The checkpoint's optimiser state brings Adam's moments; its settings used to override the flags
+    (config.yaml said --weight-decay 0.0 while the optimiser kept 0.1)."""
+    first, again, holds = OPTIMISER_FLAGS[module.__name__]
+    out = tmp_path / "run"
+    module.main(["--env", "Pendulum-v1", "--total-steps", str(2 * per_iteration), "--out", str(out), *tiny, *first])
+    assert not holds(torch.load(out / "checkpoints" / "final.pt", weights_only=False)["agent"])
+    module.main(["--resume", str(out / "checkpoints" / "final.pt"), "--total-steps", str(4 * per_iteration), *again])
+    assert holds(torch.load(out / "checkpoints" / "final.pt", weights_only=False)["agent"])

@@ -208,14 +208,27 @@ def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
     """Merges defaults -> suites.<suite> -> tasks.<env> for this script (see hparams.yaml)."""
     path = path or HPARAMS_PATH
     with open(path) as f:
-        spec = yaml.safe_load(f)
+        try:
+            spec = yaml.safe_load(f)
+        except yaml.YAMLError as error:
+            raise ConfigError(f"{path.name} is not valid YAML ({' '.join(str(error).split())}); fix it "
+                              f"(`git diff {path.name}` shows what changed)") from None
+
+    def mapping(value, where: str) -> dict:
+        if value is not None and not isinstance(value, dict):
+            raise ConfigError(f"{path.name}: {where} must map keys to values, not be a {type(value).__name__}; "
+                              "check its indentation")
+        return value or {}
+
+    spec = mapping(spec, "the file")
     script_names = {"fast_td3", "fast_sac", "ppo"}
     fields = {f.name for f in dataclasses.fields(Args)}
     config: dict = {}
-    layers = [("defaults", spec.get("defaults", {})), (f"suites.{suite}", spec.get("suites", {}).get(suite))]
-    layers.append((f"tasks.{env_name}", spec.get("tasks", {}).get(env_name)))
+    suites, tasks = mapping(spec.get("suites"), "suites"), mapping(spec.get("tasks"), "tasks")
+    layers = [("defaults", spec.get("defaults")), (f"suites.{suite}", suites.get(suite)),
+              (f"tasks.{env_name}", tasks.get(env_name))]
     for where, layer in layers:
-        layer = layer or {}
+        layer = mapping(layer, where)
         # plain keys are every script's (but OTHER_SCRIPTS_PLAIN_KEYS), so one this script does not
         # know is a typo; within a layer this script's own section wins over them, wherever it stands
         plain = {key: value for key, value in layer.items() if key not in script_names}
@@ -224,7 +237,7 @@ def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
             raise ConfigError(f"{path.name}: {where} has keys {unknown} that {ALGORITHM}.py does not read; fix "
                               "their spelling, or move a key of one script into that script's section")
         config.update({key: value for key, value in plain.items() if key in fields})
-        section = layer.get(ALGORITHM) or {}
+        section = mapping(layer.get(ALGORITHM), f"{where}.{ALGORITHM}")
         unknown = sorted(set(section) - fields)
         if unknown:
             raise ConfigError(f"{path.name}: {where}.{ALGORITHM} has unknown keys {unknown}; remove them")
@@ -255,7 +268,10 @@ def check_types(config: dict, source: str) -> dict:
         if key not in hints:
             raise ConfigError(f"{source}: unknown key {key!r}; remove it")
         if not _type_ok(value, hints[key]):
-            raise ConfigError(f"{source}: {key} must be {hints[key]}, got {value!r}")
+            # PyYAML follows YAML 1.1, where a number needs a dot before its exponent
+            as_text = isinstance(value, str) and _is_number(value)
+            fix = "; YAML reads a number like 3e-4 as text: write 3.0e-4" if as_text else ""
+            raise ConfigError(f"{source}: {key} must be {hints[key]}, got {value!r}{fix}")
         if typing.get_origin(hints[key]) is tuple:
             config[key] = tuple(value)
     missing = [f.name for f in dataclasses.fields(Args) if f.name not in config and f.default is dataclasses.MISSING]

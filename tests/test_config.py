@@ -78,3 +78,37 @@ def test_a_config_from_before_num_workers_still_resumes():
         config = {**module.load_layers("Pendulum-v1", "gymnasium"), "env": "Pendulum-v1"}
         del config["num_workers"]
         assert module.Args(**module.check_types(config, "checkpoint old.pt")).num_workers is None
+
+
+def test_a_broken_hparams_yaml_is_named_not_a_traceback(tmp_path):
+    text = (Path(__file__).resolve().parents[1] / "hparams.yaml").read_text()
+    path = tmp_path / "hparams.yaml"
+    path.write_text(text.replace("  num_envs: ", "  num_envs: [", 1))  # an unclosed list
+    for module in SCRIPTS.values():
+        with pytest.raises(module.ConfigError, match=r"^hparams\.yaml is not valid YAML \(.*line \d+.*\); fix it "
+                                                     r"\(`git diff hparams\.yaml` shows what changed\)$"):
+            module.load_layers("Pendulum-v1", "gymnasium", path)
+    spec = yaml.safe_load(text)
+    spec["tasks"]["Pendulum-v1"] = [1]  # a list where a mapping belongs (a lost indentation)
+    path.write_text(yaml.safe_dump(spec))
+    for module in SCRIPTS.values():
+        with pytest.raises(module.ConfigError) as error:
+            module.load_layers("Pendulum-v1", "gymnasium", path)
+        assert str(error.value) == ("hparams.yaml: tasks.Pendulum-v1 must map keys to values, not be a list; "
+                                    "check its indentation")
+
+
+def test_a_number_that_yaml_reads_as_text_and_a_bool_for_an_int_are_named(tmp_path):
+    spec = yaml.safe_load(yaml.safe_dump(SPEC))
+    path = tmp_path / "hparams.yaml"
+    for module in SCRIPTS.values():
+        spec["tasks"]["Pendulum-v1"] = {"gamma": "9e-1"}  # what PyYAML makes of `gamma: 9e-1`
+        path.write_text(yaml.safe_dump(spec))
+        with pytest.raises(module.ConfigError) as error:
+            module.check_types(module.load_layers("Pendulum-v1", "gymnasium", path), "hparams.yaml")
+        assert str(error.value) == ("hparams.yaml: gamma must be <class 'float'>, got '9e-1'; YAML reads a number "
+                                    "like 3e-4 as text: write 3.0e-4")
+        spec["tasks"]["Pendulum-v1"] = {"episode_length": True}  # ppo_baseline.py once took it for 1
+        path.write_text(yaml.safe_dump(spec))
+        with pytest.raises(module.ConfigError, match=r"^hparams\.yaml: episode_length must be int \| None, got True$"):
+            module.check_types(module.load_layers("Pendulum-v1", "gymnasium", path), "hparams.yaml")

@@ -13,7 +13,7 @@ with a host clock around a device synchronisation, because JAX runs on its own s
 
 Floors: arithmetic at the card's bf16 matmul rate measured here, memory traffic at the
 device-to-device copy bandwidth measured here, and the bare physics for the env step. It prints a
-table and writes JSON. On CPU it runs at tiny sizes (the test suite's smoke test).
+table and writes JSON. On CPU, pass tiny sizes (as the test suite's smoke test does).
 
 With ``--profile`` it then runs torch.profiler over a few critic updates, actor updates and whole
 iterations, each apart and called as they are timed, and reports per call the kernels (ops on
@@ -34,7 +34,7 @@ from pathlib import Path
 import torch
 
 import fast_td3
-from envs import make_env
+from envs import EnvError, make_env
 
 
 def sync(device: torch.device) -> None:
@@ -343,23 +343,38 @@ def main(argv: list[str] | None = None) -> list[dict]:
         argv, overrides = argv[: argv.index("--")], argv[argv.index("--") + 1:]
     else:
         overrides = []
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="benchmark.py", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", required=True)
     parser.add_argument("--num-envs", type=int, nargs="+", default=[1024])
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--out", type=Path, default=None, help="JSON file for the reports")
     parser.add_argument("--profile", action="store_true", help="profile critic and actor updates and iterations too")
     options = parser.parse_args(argv)
+    if options.repeats < 1:
+        parser.error(f"--repeats must be at least 1, got {options.repeats}")
+    if options.out is not None and not options.out.absolute().parent.is_dir():
+        parser.error(f"--out {options.out}: {options.out.absolute().parent} is not a directory; create it or pass "
+                     "another --out")
+    # every size's flags are checked before the first is timed (minutes each on a GPU)
+    try:
+        configs = [fast_td3.parse_args(["--env", options.env, "--num-envs", str(n), *overrides])[0]
+                   for n in options.num_envs]
+    except (fast_td3.ConfigError, EnvError) as error:
+        parser.error(str(error))
     reports = []
-    for num_envs in options.num_envs:
-        args, _ = fast_td3.parse_args(["--env", options.env, "--num-envs", str(num_envs), *overrides])
-        report = benchmark(args, options.repeats, options.profile)
+    for args in configs:
+        try:
+            report = benchmark(args, options.repeats, options.profile)
+        except (fast_td3.ConfigError, EnvError) as error:  # the replay buffer does not fit, for example
+            kept = f"; {options.out} holds the sizes before it" if reports and options.out else ""
+            sys.exit(f"benchmark.py: error: --num-envs {args.num_envs}: {error}{kept}")
         print(table(report), flush=True)
         if options.profile:
             print(profile_table(report), flush=True)
         reports.append(report)
-    if options.out:
-        options.out.write_text(json.dumps(reports, indent=2))
+        if options.out:  # after every size, so that a later one that fails loses nothing
+            options.out.write_text(json.dumps(reports, indent=2))
     return reports
 
 

@@ -101,7 +101,8 @@ def read_off(curve: dict[str, list[float]], key: str, x: float) -> float:
 
 
 def main(argv: list[str] | None = None) -> dict[str, list[float]]:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="plot_curves.py", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--reference", type=Path, required=True, help="one of the report's paper_curves/*.json")
     parser.add_argument("--task", required=True, help="the task's name in that file (T1JoystickFlatTerrain, ...)")
     parser.add_argument("--run", action="append", default=[], metavar="LABEL=METRICS_CSV",

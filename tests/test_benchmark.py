@@ -86,3 +86,28 @@ def test_benchmark_profile_on_cpu(tmp_path, capsys):
         for kernel in summary["kernels"]:
             assert 0 < kernel["share"] <= 1 and kernel["ms"] > 0 and kernel["calls"] > 0
     assert "profile critic_update" in capsys.readouterr().out
+
+
+def test_bad_sizes_stop_before_timing_and_a_failing_size_keeps_the_ones_before(tmp_path, capsys, monkeypatch):
+    benchmark = load_benchmark()
+    out = tmp_path / "bench.json"
+    argv = tiny_argv(out)
+    sizes = argv.index("--num-envs") + 1
+    with pytest.raises(SystemExit):
+        benchmark.main([*argv[:sizes + 1], "0", *argv[sizes + 1:]])  # --num-envs 2 0
+    assert "benchmark.py: error: --num-envs must be positive, got 0" in capsys.readouterr().err
+    assert not out.exists()
+
+    real = benchmark.benchmark
+
+    def out_of_memory_at_4(args, repeats, profile):
+        if args.num_envs == 4:  # as the replay buffer's check on a card without room for it
+            raise benchmark.fast_td3.ConfigError("the replay buffer (4 envs x 50 steps) needs 9.0 GiB")
+        return real(args, repeats, profile)
+
+    monkeypatch.setattr(benchmark, "benchmark", out_of_memory_at_4)
+    with pytest.raises(SystemExit) as stop:
+        benchmark.main([*argv[:sizes + 1], "4", *argv[sizes + 1:]])  # --num-envs 2 4
+    assert stop.value.code == (f"benchmark.py: error: --num-envs 4: the replay buffer (4 envs x 50 steps) needs "
+                               f"9.0 GiB; {out} holds the sizes before it")
+    assert [report["num_envs"] for report in json.loads(out.read_text())] == [2]

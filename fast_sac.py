@@ -38,6 +38,7 @@ import argparse
 import contextlib
 import csv
 import dataclasses
+import importlib.util
 import math
 import os
 import random
@@ -335,6 +336,8 @@ def validate(args: Args) -> None:
             raise ConfigError(message)
     if args.device == "cuda" and not torch.cuda.is_available():
         raise ConfigError("--device cuda was asked for but torch sees no CUDA device; use --device cpu")
+    if args.wandb_project and importlib.util.find_spec("wandb") is None:
+        raise ConfigError("--wandb-project needs wandb, which is not installed: pip install -e '.[wandb]'")
     check_env_options(args.env, num_envs=args.num_envs, **env_options_of(args))
     if args.out:  # a resume may continue its own run directory, never write into another run's
         existing = Path(args.out)

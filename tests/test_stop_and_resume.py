@@ -217,6 +217,19 @@ def test_an_out_that_cannot_be_created_is_refused_before_the_envs_start(tmp_path
 
 
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_wandb_asked_for_but_missing_is_refused_before_anything_is_written(tmp_path, monkeypatch, module, tiny,
+                                                                           per_iteration):
+    real_find_spec = module.importlib.util.find_spec  # wandb is an optional extra: absent as far as this test goes
+    monkeypatch.setattr(module.importlib.util, "find_spec",
+                        lambda name, *rest: None if name == "wandb" else real_find_spec(name, *rest))
+    with pytest.raises(SystemExit) as stop:
+        module.main(["--env", "Pendulum-v1", "--out", str(tmp_path / "run"), "--wandb-project", "mine", *tiny])
+    assert stop.value.code == (f"{module.__name__}.py: error: --wandb-project needs wandb, which is not installed: "
+                               "pip install -e '.[wandb]'")
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
 def test_a_moved_run_resumes_where_it_now_is_and_never_into_another_run(tmp_path, capsys, module, tiny,
                                                                          per_iteration):
     """The checkpoint's config names the --out it was written to; a resume of a copy must not go

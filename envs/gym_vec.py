@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import atexit
 import signal
+import weakref
 from collections.abc import Callable, Sequence
 
 import gymnasium as gym
@@ -137,6 +138,38 @@ def _make_group(member_fns: list[Callable[[], gym.Env]], first_seed: int) -> Cal
     return thunk
 
 
+# Worker envs not closed yet. Their workers ignore SIGTERM (_make_group), and multiprocessing's exit
+# handler ends daemon children with SIGTERM and then joins them: without this set's own exit
+# handler, a process that ends without close() (an uncaught exception) would wait for them forever.
+# Weak references: an env dropped unclosed still ends its workers as before (their pipes close).
+_open_worker_envs: weakref.WeakSet[SubprocVecEnv] = weakref.WeakSet()
+
+
+def _shut_down(venv: SubprocVecEnv) -> None:
+    """Closes the workers; where one has died (SubprocVecEnv.close then raises on its pipe before it
+    reaches the others), kills the rest."""
+    _open_worker_envs.discard(venv)
+    try:
+        venv.close()
+    except (EOFError, OSError):
+        for process in venv.processes:
+            process.kill()
+            process.join()
+        venv.closed = True
+
+
+def _shut_down_open_worker_envs() -> None:
+    for venv in list(_open_worker_envs):
+        _shut_down(venv)
+
+
+def _close_at_exit(venv: SubprocVecEnv) -> None:
+    _open_worker_envs.add(venv)
+    # (re-)registered after multiprocessing's exit handler (imported by now), so it runs before it
+    atexit.unregister(_shut_down_open_worker_envs)
+    atexit.register(_shut_down_open_worker_envs)
+
+
 class GymVecEnv(VecEnv):
     def __init__(
         self,
@@ -158,11 +191,7 @@ class GymVecEnv(VecEnv):
             k = self.envs_per_worker
             groups = [_make_group(thunks[i * k:(i + 1) * k], seed + i * k) for i in range(self.num_workers)]
             self.envs = SubprocVecEnv(groups)
-            # The workers ignore SIGTERM (above), so multiprocessing's exit handler, which terminates
-            # daemon children and then joins them, would wait for them forever whenever the main
-            # process ends without close() (an uncaught exception). Registered after multiprocessing's
-            # own handler, this one runs first and closes them.
-            atexit.register(self.envs.close)
+            _close_at_exit(self.envs)
             obs_space = self.envs.get_attr("single_observation_space", indices=[0])[0]
             space = self.envs.get_attr("single_action_space", indices=[0])[0]
         else:
@@ -235,5 +264,7 @@ class GymVecEnv(VecEnv):
         return np.asarray(frame, dtype=np.uint8)
 
     def close(self) -> None:
-        atexit.unregister(self.envs.close)
-        self.envs.close()
+        if isinstance(self.envs, SubprocVecEnv):
+            _shut_down(self.envs)
+        else:
+            self.envs.close()

@@ -235,16 +235,19 @@ def test_scripts_give_eval_envs_the_auto_rule_capped_by_num_workers(script, monk
         assert calls == expected, flags
 
 
-def test_a_process_that_dies_without_closing_its_worker_envs_still_exits():
+@pytest.mark.parametrize("worker_killed", [False, True], ids=["workers_alive", "a_worker_killed"])
+def test_a_process_that_dies_without_closing_its_worker_envs_still_exits(worker_killed):
     # The workers ignore SIGTERM (so that a stop signal reaches the training script first), which
-    # once made multiprocessing's exit handler wait for them forever after any uncaught exception.
+    # once made multiprocessing's exit handler wait for them forever after any uncaught exception;
+    # with one worker dead, SubprocVecEnv.close() raises on its pipe before it reaches the others.
     import subprocess
     import sys
 
     code = ("from envs.gym_vec import GymVecEnv\n"
             "venv = GymVecEnv('Pendulum-v1', 2, 0, num_workers=2)\n"
             "venv.reset()\n"
-            "raise SystemExit('died with the envs open')\n")
+            + ("venv.envs.processes[0].kill(); venv.envs.processes[0].join()\n" if worker_killed else "")
+            + "raise SystemExit('died with the envs open')\n")
     repo = Path(__file__).resolve().parents[1]
     try:
         finished = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True, text=True,
@@ -252,3 +255,17 @@ def test_a_process_that_dies_without_closing_its_worker_envs_still_exits():
     except subprocess.TimeoutExpired:
         pytest.fail("the process hung at exit, waiting for its worker processes")
     assert (finished.returncode, finished.stderr.strip().splitlines()[-1]) == (1, "died with the envs open")
+
+
+def test_worker_envs_dropped_unclosed_end_their_workers():
+    import gc
+    import time
+
+    venv = GymVecEnv("Pendulum-v1", 2, 0, num_workers=2)
+    processes = venv.envs.processes
+    del venv
+    gc.collect()  # their pipes close, and each worker leaves its loop
+    deadline = time.monotonic() + 30
+    while any(process.is_alive() for process in processes) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(process.is_alive() for process in processes)

@@ -269,9 +269,9 @@ def check_types(config: dict, source: str) -> dict:
         if key not in hints:
             raise ConfigError(f"{source}: unknown key {key!r}; remove it")
         if not _type_ok(value, hints[key]):
-            # PyYAML follows YAML 1.1, where a number needs a dot before its exponent
-            as_text = isinstance(value, str) and _is_number(value)
-            fix = "; YAML reads a number like 3e-4 as text: write 3.0e-4" if as_text else ""
+            # PyYAML follows YAML 1.1, where a float with an exponent needs a dot and a signed exponent
+            as_text = isinstance(value, str) and "e" in value.lower() and _is_number(value)
+            fix = "; YAML reads 3e-4 or 1.0e3 as text: write 3.0e-4 or 1.0e+3" if as_text else ""
             raise ConfigError(f"{source}: {key} must be {hints[key]}, got {value!r}{fix}")
         if typing.get_origin(hints[key]) is tuple:
             config[key] = tuple(value)
@@ -351,8 +351,9 @@ def validate(args: Args) -> None:
                               f"{existing / 'checkpoints'}/<checkpoint>.pt, or pass a new --out")
 
 
-# What the networks' and normalisers' shapes depend on, and num_envs, which turns the iteration
-# counter into env steps (step_<env steps>.pt, metrics.csv): a resumed run must keep them.
+# What the networks' shapes and inputs depend on (obs_normalization: they learnt on normalised
+# observations), and num_envs, which turns the iteration counter into env steps (step_<env
+# steps>.pt, metrics.csv): a resumed run must keep them.
 FIXED_ON_RESUME = ("env", "num_envs", "actor_hidden_dims", "critic_hidden_dims", "num_atoms", "v_min", "v_max",
                    "obs_normalization")
 
@@ -1115,9 +1116,12 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     agent = FastSAC(args, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
     buffer = ReplayBuffer(args.num_envs, args.buffer_size, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
     counters = {"iteration": 0, "updates": 0, "wall_time_s": 0.0}
+    total_iterations = max(1, args.total_steps // args.num_envs)
     if checkpoint is not None:
         agent.load_full_state(checkpoint["agent"])
         counters.update(checkpoint["counters"])
+        # the schedule from this run's flags (--critic-lr, --total-steps, ...) from the first update on
+        agent.set_learning_rates(counters["iteration"] / total_iterations)
         restore_rng(checkpoint["rng"])
         if "replay_buffer" in checkpoint:
             try:
@@ -1127,7 +1131,6 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
                 print(f"replay buffer not restored ({error}): it refills from empty")
         else:
             print("no replay buffer beside the checkpoint: it refills from empty (see --save-buffer)")
-    total_iterations = max(1, args.total_steps // args.num_envs)
 
     # --- speed switches, applied once the functions exist ---
     use_amp = args.amp == "on" or (args.amp == "auto" and on_cuda)

@@ -253,9 +253,9 @@ def check_types(config: dict, source: str) -> dict:
         if key not in hints:
             raise ConfigError(f"{source}: unknown key {key!r}; remove it")
         if not _type_ok(value, hints[key]):
-            # PyYAML follows YAML 1.1, where a number needs a dot before its exponent
-            as_text = isinstance(value, str) and _is_number(value)
-            fix = "; YAML reads a number like 3e-4 as text: write 3.0e-4" if as_text else ""
+            # PyYAML follows YAML 1.1, where a float with an exponent needs a dot and a signed exponent
+            as_text = isinstance(value, str) and "e" in value.lower() and _is_number(value)
+            fix = "; YAML reads 3e-4 or 1.0e3 as text: write 3.0e-4 or 1.0e+3" if as_text else ""
             raise ConfigError(f"{source}: {key} must be {hints[key]}, got {value!r}{fix}")
         if typing.get_origin(hints[key]) is tuple:
             config[key] = tuple(value)
@@ -330,7 +330,8 @@ def validate(args: Args) -> None:
                               f"{existing / 'checkpoints'}/<checkpoint>.pt, or pass a new --out")
 
 
-# What the networks' and normalisers' shapes depend on: a resumed run must keep them.
+# What the networks' shapes and inputs depend on (obs_normalization: they learnt on normalised
+# observations): a resumed run must keep them.
 FIXED_ON_RESUME = ("env", "actor_hidden_dims", "critic_hidden_dims", "num_atoms", "v_min", "v_max",
                    "obs_normalization")
 
@@ -1012,6 +1013,8 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     if checkpoint is not None:
         agent.load_full_state(checkpoint["agent"])
         counters.update(checkpoint["counters"])
+        # the schedule from this run's flags (--critic-lr, --total-steps, ...) from the first update on
+        agent.set_learning_rates(counters["env_steps"] / args.total_steps)
         restore_rng(checkpoint["rng"])
         if "replay_buffer" in checkpoint:
             try:

@@ -255,9 +255,9 @@ def check_types(config: dict, source: str) -> dict:
         if key not in hints:
             raise ConfigError(f"{source}: unknown key {key!r}; remove it")
         if not _type_ok(value, hints[key]):
-            # PyYAML follows YAML 1.1, where a number needs a dot before its exponent
-            as_text = isinstance(value, str) and _is_number(value)
-            fix = "; YAML reads a number like 3e-4 as text: write 3.0e-4" if as_text else ""
+            # PyYAML follows YAML 1.1, where a float with an exponent needs a dot and a signed exponent
+            as_text = isinstance(value, str) and "e" in value.lower() and _is_number(value)
+            fix = "; YAML reads 3e-4 or 1.0e3 as text: write 3.0e-4 or 1.0e+3" if as_text else ""
             raise ConfigError(f"{source}: {key} must be {hints[key]}, got {value!r}{fix}")
         if typing.get_origin(hints[key]) is tuple:
             config[key] = tuple(value)
@@ -292,6 +292,7 @@ def validate(args: Args) -> None:
          f"(num_envs x num_steps_per_env = {rollout})"),
         (args.max_wall_time_s >= 0, f"--max-wall-time-s must be >= 0 (0: no limit), got {args.max_wall_time_s}"),
         (args.num_epochs >= 1, f"--num-epochs must be at least 1, got {args.num_epochs}"),
+        (rollout >= 2, f"a rollout needs at least 2 transitions (num_envs x num_steps_per_env = {rollout})"),
         (1 <= args.num_minibatches <= rollout // 2,
          f"--num-minibatches must be between 1 and {rollout // 2}: each minibatch needs at least 2 of the "
          f"rollout's {rollout} transitions (num_envs x num_steps_per_env) to normalise its advantages, "

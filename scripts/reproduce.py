@@ -114,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
         except EnvError as error:
             parser.error(str(error))
         plot_curves.reference_curves(args.reference, task)  # stops with its message; pass --task to match
-        import matplotlib  # noqa: F401  (the plot needs it)
+        if importlib.util.find_spec("matplotlib") is None:
+            parser.error("--reference needs matplotlib for the plot: pip install -e '.[plots]'")
     commands = {}
     for script in args.scripts:
         run_dir = args.out / script

@@ -106,8 +106,10 @@ def test_a_number_that_yaml_reads_as_text_and_a_bool_for_an_int_are_named(tmp_pa
         path.write_text(yaml.safe_dump(spec))
         with pytest.raises(module.ConfigError) as error:
             module.check_types(module.load_layers("Pendulum-v1", "gymnasium", path), "hparams.yaml")
-        assert str(error.value) == ("hparams.yaml: gamma must be <class 'float'>, got '9e-1'; YAML reads a number "
-                                    "like 3e-4 as text: write 3.0e-4")
+        assert str(error.value) == ("hparams.yaml: gamma must be <class 'float'>, got '9e-1'; YAML reads 3e-4 or "
+                                    "1.0e3 as text: write 3.0e-4 or 1.0e+3")
+        assert [yaml.safe_load(f"x: {text}")["x"] for text in ("9e-1", "1.0e3", "3.0e-4", "1.0e+3")] == [
+            "9e-1", "1.0e3", 3.0e-4, 1000.0]  # what the fix says, checked against PyYAML itself
         spec["tasks"]["Pendulum-v1"] = {"episode_length": True}  # ppo_baseline.py once took it for 1
         path.write_text(yaml.safe_dump(spec))
         with pytest.raises(module.ConfigError, match=r"^hparams\.yaml: episode_length must be int \| None, got True$"):

@@ -321,6 +321,8 @@ def run_bad(argv, capsys):
         (["--num-minibatches", "100"], "--num-minibatches must be between 1 and 64: each minibatch needs at least 2 "
                                        "of the rollout's 128 transitions"),
         (["--seed", "-1"], "--seed must be in [0, 2**32), got -1"),
+        (["--num-envs", "1", "--num-steps-per-env", "1", "--total-steps", "1"],
+         "a rollout needs at least 2 transitions (num_envs x num_steps_per_env = 1)"),
         (["--episode-length", "0"], "--episode-length must be positive (or unset for the task's own), got 0"),
         (["--schedule", "adaptive", "--learning-rate", "0.1"],
          "--learning-rate 0.1 must lie in [--min-lr, --max-lr] = [1e-05, 0.01] for the adaptive schedule"),

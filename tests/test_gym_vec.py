@@ -235,18 +235,20 @@ def test_scripts_give_eval_envs_the_auto_rule_capped_by_num_workers(script, monk
         assert calls == expected, flags
 
 
-@pytest.mark.parametrize("worker_killed", [False, True], ids=["workers_alive", "a_worker_killed"])
-def test_a_process_that_dies_without_closing_its_worker_envs_still_exits(worker_killed):
+@pytest.mark.parametrize("case", ["workers_alive", "a_worker_killed", "a_worker_failed_to_build"])
+def test_a_process_that_dies_without_closing_its_worker_envs_still_exits(case):
     # The workers ignore SIGTERM (so that a stop signal reaches the training script first), which
     # once made multiprocessing's exit handler wait for them forever after any uncaught exception;
-    # with one worker dead, SubprocVecEnv.close() raises on its pipe before it reaches the others.
+    # with one worker dead, SubprocVecEnv.close() raises on its pipe before it reaches the others,
+    # and where a worker dies building its envs, SubprocVecEnv's constructor raises.
     import subprocess
     import sys
 
+    make_kwargs = "{'no_such_option': 1}" if case == "a_worker_failed_to_build" else "None"
     code = ("from envs.gym_vec import GymVecEnv\n"
-            "venv = GymVecEnv('Pendulum-v1', 2, 0, num_workers=2)\n"
+            f"venv = GymVecEnv('Pendulum-v1', 2, 0, num_workers=2, make_kwargs={make_kwargs})\n"
             "venv.reset()\n"
-            + ("venv.envs.processes[0].kill(); venv.envs.processes[0].join()\n" if worker_killed else "")
+            + ("venv.envs.processes[0].kill(); venv.envs.processes[0].join()\n" if case == "a_worker_killed" else "")
             + "raise SystemExit('died with the envs open')\n")
     repo = Path(__file__).resolve().parents[1]
     try:
@@ -254,7 +256,10 @@ def test_a_process_that_dies_without_closing_its_worker_envs_still_exits(worker_
                                   timeout=60)
     except subprocess.TimeoutExpired:
         pytest.fail("the process hung at exit, waiting for its worker processes")
-    assert (finished.returncode, finished.stderr.strip().splitlines()[-1]) == (1, "died with the envs open")
+    if case == "a_worker_failed_to_build":  # the worker's own traceback names the cause
+        assert finished.returncode == 1 and "unexpected keyword argument 'no_such_option'" in finished.stderr
+    else:
+        assert (finished.returncode, finished.stderr.strip().splitlines()[-1]) == (1, "died with the envs open")
 
 
 def test_worker_envs_dropped_unclosed_end_their_workers():

@@ -61,6 +61,8 @@ import yaml
 from envs import EnvError, auto_num_workers, check_env_options, make_env, resolve_env
 
 ALGORITHM = "fast_sac"
+# The "algorithm" tag each of the three scripts writes into its checkpoints, and the script.
+CHECKPOINT_WRITERS = {"fast_td3": "fast_td3.py", "fast_sac": "fast_sac.py", "ppo": "ppo_baseline.py"}
 HPARAMS_PATH = Path(__file__).resolve().parent / "hparams.yaml"
 OTHER_SCRIPTS_PLAIN_KEYS: set[str] = set()  # plain keys of hparams.yaml that only other scripts read
 
@@ -320,7 +322,10 @@ def validate(args: Args) -> None:
             args.log_std_min < args.log_std_max,
             f"--log-std-min ({args.log_std_min}) must be below --log-std-max ({args.log_std_max})",
         ),
-        (args.init_alpha > 0.0, f"--init-alpha must be positive (alpha = exp(log_alpha)), got {args.init_alpha}"),
+        (0.0 < args.init_alpha < math.inf,
+         f"--init-alpha must be positive and finite (alpha = exp(log_alpha)), got {args.init_alpha}"),
+        (math.isfinite(args.target_entropy_scale),
+         f"--target-entropy-scale must be a finite number, got {args.target_entropy_scale}"),
         (min(args.critic_lr, args.actor_lr, args.critic_lr_end, args.actor_lr_end, args.alpha_lr) >= 0,
          "learning rates must be >= 0"),
         (len(args.actor_hidden_dims) > 0 and len(args.critic_hidden_dims) > 0, "hidden dims must not be empty"),
@@ -368,7 +373,12 @@ def load_checkpoint(path: str | Path) -> dict:
         checkpoint = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as error:  # unreadable, truncated or not a torch file
         raise ConfigError(f"cannot read checkpoint {path}: {error}; pass a file written by fast_sac.py") from None
-    if not isinstance(checkpoint, dict) or checkpoint.get("algorithm") != ALGORITHM:
+    tag = checkpoint.get("algorithm") if isinstance(checkpoint, dict) else None
+    if tag != ALGORITHM:
+        if isinstance(tag, str) and tag in CHECKPOINT_WRITERS:
+            writer = CHECKPOINT_WRITERS[tag]
+            raise ConfigError(f"{path} was written by {writer}, not fast_sac.py; resume it with "
+                              f"python {writer} --resume {path}")
         raise ConfigError(f"{path} is not a fast_sac.py checkpoint; pass a file from <run>/checkpoints/")
     buffer_path = Path(path).with_suffix(".buffer")
     if buffer_path.exists():  # mapped, not read: train() copies it into the buffer it allocates
@@ -425,6 +435,12 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
             if getattr(args, key) != saved:
                 raise ConfigError(f"--{key.replace('_', '-')} cannot change on resume (the checkpoint has "
                                   f"{saved}); start a new run instead")
+        # The checkpoint's log_alpha is what a resumed run goes on from: a new --init-alpha would
+        # be silently ignored.
+        if args.init_alpha != base["init_alpha"]:
+            raise ConfigError(f"--init-alpha only sets a new run's starting temperature; a resumed run goes on "
+                              f"from the checkpoint's alpha (it started at {base['init_alpha']}): drop the flag, "
+                              "or start a new run")
     validate(args)
     return args, checkpoint
 

@@ -65,6 +65,8 @@ from envs import EnvError, auto_num_workers, check_env_options, make_env, resolv
 
 ALGORITHM = "ppo"
 SCRIPT = "ppo_baseline.py"
+# The "algorithm" tag each of the three scripts writes into its checkpoints, and the script.
+CHECKPOINT_WRITERS = {"fast_td3": "fast_td3.py", "fast_sac": "fast_sac.py", "ppo": "ppo_baseline.py"}
 HPARAMS_PATH = Path(__file__).resolve().parent / "hparams.yaml"
 OTHER_SCRIPTS_PLAIN_KEYS = {"save_buffer"}  # plain keys of hparams.yaml that only the off-policy scripts read
 
@@ -345,7 +347,12 @@ def load_checkpoint(path: str | Path) -> dict:
         checkpoint = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as error:  # unreadable, truncated or not a torch file
         raise ConfigError(f"cannot read checkpoint {path}: {error}; pass a file written by {SCRIPT}") from None
-    if not isinstance(checkpoint, dict) or checkpoint.get("algorithm") != ALGORITHM:
+    tag = checkpoint.get("algorithm") if isinstance(checkpoint, dict) else None
+    if tag != ALGORITHM:
+        if isinstance(tag, str) and tag in CHECKPOINT_WRITERS:
+            writer = CHECKPOINT_WRITERS[tag]
+            raise ConfigError(f"{path} was written by {writer}, not {SCRIPT}; resume it with "
+                              f"python {writer} --resume {path}")
         raise ConfigError(f"{path} is not a {SCRIPT} checkpoint; pass a file from <run>/checkpoints/")
     return checkpoint
 

@@ -341,7 +341,9 @@ def run_bad(argv, capsys):
          "--batch-size 5000 is larger than the replay buffer holds (buffer_size x num_envs = 400)"),
         (["--v-min", "5", "--v-max", "5"], "--v-min (5.0) must be below --v-max (5.0)"),
         (["--log-std-min", "0", "--log-std-max", "-5"], "--log-std-min (0.0) must be below --log-std-max (-5.0)"),
-        (["--init-alpha", "0"], "--init-alpha must be positive (alpha = exp(log_alpha)), got 0.0"),
+        (["--init-alpha", "0"], "--init-alpha must be positive and finite (alpha = exp(log_alpha)), got 0.0"),
+        (["--init-alpha", "inf"], "--init-alpha must be positive and finite (alpha = exp(log_alpha)), got inf"),
+        (["--target-entropy-scale", "nan"], "--target-entropy-scale must be a finite number, got nan"),
         (["--alpha-lr", "-1"], "learning rates must be >= 0"),
         (["--max-wall-time-s", "-1"], "--max-wall-time-s must be >= 0 (0: no limit), got -1.0"),
         (["--domain-randomization"], "--domain-randomization True is not supported by gymnasium envs"),
@@ -389,7 +391,12 @@ def test_foreign_and_corrupt_checkpoints_are_refused_and_left_alone(tmp_path, ca
     td3 = tmp_path / "td3.pt"
     torch.save({"algorithm": "fast_td3", "config": {}}, td3)  # what fast_td3.py writes at the top level
     text = run_bad(["--resume", str(td3)], capsys)
-    assert text == f"fast_sac.py: error: {td3} is not a fast_sac.py checkpoint; pass a file from <run>/checkpoints/"
+    assert text == (f"fast_sac.py: error: {td3} was written by fast_td3.py, not fast_sac.py; "
+                    f"resume it with python fast_td3.py --resume {td3}")
+    other = tmp_path / "other.pt"
+    torch.save({"algorithm": ["fast_sac"], "config": {}}, other)  # no script writes such a tag
+    text = run_bad(["--resume", str(other)], capsys)
+    assert text == f"fast_sac.py: error: {other} is not a fast_sac.py checkpoint; pass a file from <run>/checkpoints/"
 
 
 def test_resume_refuses_a_different_env_or_architecture(tmp_path, capsys):
@@ -404,6 +411,10 @@ def test_resume_refuses_a_different_env_or_architecture(tmp_path, capsys):
     text = run_bad(["--resume", str(path), "--obs-normalization" if not args.obs_normalization
                     else "--no-obs-normalization"], capsys)
     assert text.startswith("fast_sac.py: error: --obs-normalization cannot change on resume")
+    text = run_bad(["--resume", str(path), "--init-alpha", str(args.init_alpha * 10)], capsys)
+    assert text == ("fast_sac.py: error: --init-alpha only sets a new run's starting temperature; a resumed run "
+                    f"goes on from the checkpoint's alpha (it started at {args.init_alpha}): drop the flag, "
+                    "or start a new run")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["final.pt"]
 
 

@@ -382,6 +382,10 @@ def test_bad_checkpoints_and_changed_architecture_are_refused(tmp_path, capsys):
     other = tmp_path / "td3.pt"
     torch.save({"algorithm": "fast_td3", "config": {}}, other)
     text = run_bad(["--resume", str(other)], capsys)
+    assert text == (f"ppo_baseline.py: error: {other} was written by fast_td3.py, not ppo_baseline.py; "
+                    f"resume it with python fast_td3.py --resume {other}")
+    torch.save([{"algorithm": "ppo"}], other)  # a torch file, but not a checkpoint dict
+    text = run_bad(["--resume", str(other)], capsys)
     assert text == (f"ppo_baseline.py: error: {other} is not a ppo_baseline.py checkpoint; "
                     "pass a file from <run>/checkpoints/")
     # a real checkpoint, resumed with a different network: refused before the run directory is touched

@@ -26,8 +26,6 @@ import sys
 import time
 from pathlib import Path
 
-import yaml
-
 REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = ("fast_td3", "fast_sac", "ppo_baseline")
 LABELS = {"fast_td3": "FastTD3", "fast_sac": "FastSAC", "ppo_baseline": "PPO"}
@@ -35,19 +33,34 @@ LABELS = {"fast_td3": "FastTD3", "fast_sac": "FastSAC", "ppo_baseline": "PPO"}
 
 def command_for(script: str, run_dir: Path, env: str, budget_s: float, extra: list[str]) -> list[str] | None:
     """The command that continues ``script``'s run in ``run_dir`` up to ``budget_s``; None when it
-    is finished (a final.pt written under this budget or a larger one)."""
+    is finished (its newest checkpoint is a final.pt written under this budget or a larger one)."""
     checkpoints = run_dir / "checkpoints"
     base = [sys.executable, str(REPO / f"{script}.py")]
-    if (checkpoints / "final.pt").exists():
-        with open(run_dir / "config.yaml") as f:
-            spent_budget = yaml.safe_load(f)["max_wall_time_s"]
-        if spent_budget and spent_budget < budget_s:  # a larger budget continues the finished run
-            return [*base, "--resume", str(checkpoints / "final.pt"), "--max-wall-time-s", str(budget_s)]
-        return None
+    final = checkpoints / "final.pt"
     partial = sorted(checkpoints.glob("step_*.pt"), key=lambda p: int(p.stem.removeprefix("step_")))
+    # A finished run continued under a larger budget and stopped again leaves a step_*.pt newer
+    # than its final.pt: that is where it goes on from.
+    if final.exists() and not (partial and partial[-1].stat().st_mtime > final.stat().st_mtime):
+        if budget_s > finished_budget(final, run_dir, script):  # a larger budget continues the finished run
+            return [*base, "--resume", str(final), "--max-wall-time-s", str(budget_s)]
+        return None
     if partial:
         return [*base, "--resume", str(partial[-1]), "--max-wall-time-s", str(budget_s)]
     return [*base, "--env", env, "--out", str(run_dir), "--max-wall-time-s", str(budget_s), *extra]
+
+
+def finished_budget(final: Path, run_dir: Path, script: str) -> float:
+    """The --max-wall-time-s a final.pt was written under (inf where it had none: it ran to
+    --total-steps), read from the checkpoint itself: config.yaml is rewritten as soon as a run
+    starts, so after a continuation that died early it names a budget that was never reached."""
+    import torch
+
+    try:
+        budget = torch.load(final, map_location="cpu", weights_only=False)["config"]["max_wall_time_s"]
+    except Exception as error:  # unreadable, truncated, or not one of the scripts' checkpoints
+        raise SystemExit(f"reproduce: cannot read the budget of {final} ({type(error).__name__}: {error}); "
+                         f"move {run_dir} aside to start {script} again") from None
+    return float(budget) if budget else math.inf
 
 
 def run(command: list[str]) -> int:

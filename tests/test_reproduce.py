@@ -4,6 +4,8 @@ resumed from their newest checkpoint, SIGTERM passed on to the running script.""
 import csv
 import importlib.util
 import json
+import os
+import re
 import signal
 import subprocess
 import sys
@@ -11,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "reproduce.py"
 spec = importlib.util.spec_from_file_location("reproduce", SCRIPT)
@@ -52,11 +55,26 @@ def test_a_partial_run_resumes_from_its_newest_checkpoint(tmp_path):
     command = reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, ["--seed", "2"])
     assert command[1:] == [str(SCRIPT.parents[1] / "fast_td3.py"), "--resume", str(checkpoints / "step_10.pt"),
                            "--max-wall-time-s", "60"]
-    (checkpoints / "final.pt").touch()
-    (tmp_path / "fast_td3" / "config.yaml").write_text("max_wall_time_s: 60\n")
+    final = checkpoints / "final.pt"
+    torch.save({"config": {"max_wall_time_s": 60.0}}, final)  # the part of a checkpoint reproduce reads
+    # config.yaml names the budget of the latest start, which may have died before any checkpoint
+    (tmp_path / "fast_td3" / "config.yaml").write_text("max_wall_time_s: 90\n")
     assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, []) is None
     assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 90, [])[2:] == [
-        "--resume", str(checkpoints / "final.pt"), "--max-wall-time-s", "90"]  # a larger budget continues it
+        "--resume", str(final), "--max-wall-time-s", "90"]  # a larger budget continues it
+    # ... and when that continuation is stopped, its step checkpoint is newer than final.pt
+    later = checkpoints / "step_20.pt"
+    later.touch()
+    os.utime(later, (final.stat().st_mtime + 5, final.stat().st_mtime + 5))
+    assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 90, [])[2:] == [
+        "--resume", str(later), "--max-wall-time-s", "90"]
+    later.unlink()
+    torch.save({"config": {"max_wall_time_s": 0.0}}, final)  # no budget: it ran to --total-steps
+    assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 1e9, []) is None
+    final.write_bytes(b"torn")
+    with pytest.raises(SystemExit, match=rf"^reproduce: cannot read the budget of {re.escape(str(final))} "
+                       rf"\(.*\); move {re.escape(str(tmp_path / 'fast_td3'))} aside to start fast_td3 again$"):
+        reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 90, [])
     fresh = reproduce.command_for("fast_sac", tmp_path / "fast_sac", "Pendulum-v1", 60, ["--seed", "2"])
     assert fresh[2:] == ["--env", "Pendulum-v1", "--out", str(tmp_path / "fast_sac"), "--max-wall-time-s", "60",
                          "--seed", "2"]

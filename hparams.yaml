@@ -125,6 +125,7 @@ suites:
   playground:
     num_envs: 1024
     num_eval_envs: 1024
+    total_steps: 153_600_000     # 150k iterations x 1024 envs (the report's base; joystick tasks: 100k)
     gamma: 0.97
     ppo:
       # MuJoCo Playground's Brax PPO settings for locomotion, brax_ppo_config() in

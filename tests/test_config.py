@@ -64,6 +64,28 @@ def test_layers_resolve_in_order_with_the_script_section_winning():
                           "G1JoystickRoughTerrain"]
 
 
+# Training length of the off-policy scripts in iterations, from ../shared/reference/HPARAMS.md
+# (Playground: 150k base, humanoid joystick 100k, Go1 50k; HumanoidBench: 100k base and its overrides).
+REPORT_ITERATIONS = {
+    ("CartpoleBalance", "playground"): 150_000, ("CheetahRun", "playground"): 150_000,
+    ("LeapCubeReorient", "playground"): 150_000, ("LeapCubeRotateZAxis", "playground"): 150_000,
+    ("T1JoystickFlatTerrain", "playground"): 100_000, ("G1JoystickRoughTerrain", "playground"): 100_000,
+    ("Go1JoystickFlatTerrain", "playground"): 50_000, ("Go1Getup", "playground"): 50_000,
+    ("HBLike-H1Walk-v0", "humanoidbench"): 100_000, ("h1hand-walk-v0", "humanoidbench"): 100_000,
+    ("h1hand-balance_simple-v0", "humanoidbench"): 200_000, ("h1hand-balance_hard-v0", "humanoidbench"): 1_000_000,
+    ("h1hand-pole-v0", "humanoidbench"): 150_000, ("h1hand-truck-v0", "humanoidbench"): 500_000,
+    ("h1hand-push-v0", "humanoidbench"): 1_000_000, ("h1hand-basketball-v0", "humanoidbench"): 250_000,
+    ("h1hand-window-v0", "humanoidbench"): 250_000,
+}
+
+
+@pytest.mark.parametrize("script", ["fast_td3", "fast_sac"])
+def test_off_policy_runs_last_as_many_iterations_as_the_report(script):
+    for (env, suite), iterations in REPORT_ITERATIONS.items():
+        config = SCRIPTS[script].load_layers(env, suite)
+        assert config["total_steps"] == iterations * config["num_envs"], (env, config["num_envs"])
+
+
 def test_every_script_gets_a_complete_config_for_each_suite():
     for module in SCRIPTS.values():
         for env, suite in (("Pendulum-v1", "gymnasium"), ("T1JoystickFlatTerrain", "playground"),

@@ -297,6 +297,12 @@ def env_options_of(args: Args) -> dict:
 
 def validate(args: Args) -> None:
     """Impossible values, each with the fix."""
+    # NaN passes every comparison below that it is not the first operand of, and inf learning
+    # rates, supports or noise scales turn the first update into NaNs far from the flag.
+    for field in dataclasses.fields(args):
+        value = getattr(args, field.name)
+        if isinstance(value, float) and not math.isfinite(value) and field.name != "max_wall_time_s":
+            raise ConfigError(f"--{field.name.replace('_', '-')} must be a finite number, got {value}")
     checks = [
         (0 <= args.seed < 2**32, f"--seed must be in [0, 2**32), got {args.seed}"),
         (args.num_envs > 0, f"--num-envs must be positive, got {args.num_envs}"),
@@ -322,10 +328,7 @@ def validate(args: Args) -> None:
             args.log_std_min < args.log_std_max,
             f"--log-std-min ({args.log_std_min}) must be below --log-std-max ({args.log_std_max})",
         ),
-        (0.0 < args.init_alpha < math.inf,
-         f"--init-alpha must be positive and finite (alpha = exp(log_alpha)), got {args.init_alpha}"),
-        (math.isfinite(args.target_entropy_scale),
-         f"--target-entropy-scale must be a finite number, got {args.target_entropy_scale}"),
+        (args.init_alpha > 0.0, f"--init-alpha must be positive (alpha = exp(log_alpha)), got {args.init_alpha}"),
         (min(args.critic_lr, args.actor_lr, args.critic_lr_end, args.actor_lr_end, args.alpha_lr) >= 0,
          "learning rates must be >= 0"),
         (len(args.actor_hidden_dims) > 0 and len(args.critic_hidden_dims) > 0, "hidden dims must not be empty"),

@@ -281,6 +281,12 @@ def env_options_of(args: Args) -> dict:
 
 def validate(args: Args) -> None:
     """Impossible values, each with the fix."""
+    # NaN passes every comparison below that it is not the first operand of, and inf learning
+    # rates, supports or noise scales turn the first update into NaNs far from the flag.
+    for field in dataclasses.fields(args):
+        value = getattr(args, field.name)
+        if isinstance(value, float) and not math.isfinite(value) and field.name != "max_wall_time_s":
+            raise ConfigError(f"--{field.name.replace('_', '-')} must be a finite number, got {value}")
     checks = [
         (0 <= args.seed < 2**32, f"--seed must be in [0, 2**32), got {args.seed}"),
         (args.num_envs > 0, f"--num-envs must be positive, got {args.num_envs}"),
@@ -303,6 +309,8 @@ def validate(args: Args) -> None:
         (0.0 < args.gamma <= 1.0, f"--gamma must be in (0, 1], got {args.gamma}"),
         (0.0 < args.tau <= 1.0, f"--tau must be in (0, 1], got {args.tau}"),
         (0.0 <= args.std_min <= args.std_max, "need 0 <= --std-min <= --std-max"),
+        (args.policy_noise >= 0 and args.noise_clip >= 0,  # clamp(-c, c) with c < 0 gives c everywhere
+         f"--policy-noise and --noise-clip must be >= 0, got {args.policy_noise} and {args.noise_clip}"),
         (min(args.critic_lr, args.actor_lr, args.critic_lr_end, args.actor_lr_end) >= 0, "learning rates must be >= 0"),
         (len(args.actor_hidden_dims) > 0 and len(args.critic_hidden_dims) > 0, "hidden dims must not be empty"),
         (min(args.actor_hidden_dims + args.critic_hidden_dims, default=1) > 0, "hidden dims must be positive"),

@@ -85,6 +85,11 @@ def run_bad(argv, capsys):
         (["--weight-decay", "-1"], "--weight-decay must be >= 0, got -1.0"),
         (["--max-grad-norm", "-1"], "--max-grad-norm must be >= 0 (0: no clipping), got -1.0"),
         (["--actor-init-scale", "-1"], "--actor-init-scale must be >= 0, got -1.0"),
+        (["--noise-clip", "-0.5"], "--policy-noise and --noise-clip must be >= 0, got 0.001 and -0.5"),
+        # min(lrs) >= 0 let a NaN through when it was not the first; NaN actions then crashed the projection
+        (["--actor-lr-end", "nan"], "--actor-lr-end must be a finite number, got nan"),
+        (["--v-min", "-inf"], "--v-min must be a finite number, got -inf"),
+        (["--std-max", "inf"], "--std-max must be a finite number, got inf"),
         (["--num-workers", "3"], "--num-workers 3 does not divide --num-envs 4 (every worker steps the same number"),
     ],
 )

@@ -327,6 +327,8 @@ def run_bad(argv, capsys):
         (["--schedule", "adaptive", "--learning-rate", "0.1"],
          "--learning-rate 0.1 must lie in [--min-lr, --max-lr] = [1e-05, 0.01] for the adaptive schedule"),
         (["--gae-lambda", "1.5"], "--gae-lambda must be in [0, 1], got 1.5"),
+        (["--ent-coef", "nan"], "--ent-coef must be a finite number, got nan"),
+        (["--init-noise-std", "inf"], "--init-noise-std must be a finite number, got inf"),
         (["--max-wall-time-s", "-1"], "--max-wall-time-s must be >= 0 (0: no limit), got -1.0"),
         (["--domain-randomization"], "--domain-randomization True is not supported by gymnasium envs"),
         (["--num-workers", "3"], "--num-workers 3 does not divide --num-envs 4 (every worker steps the same number"),

@@ -110,7 +110,7 @@ class Args:
     """torch.compile the update and policy functions; auto: on for CUDA, off for CPU"""
     amp: Literal["auto", "on", "off"]
     """bf16 autocast; auto: on for CUDA, off for CPU"""
-    compile_mode: str
+    compile_mode: Literal["default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"]
     """torch.compile mode on CUDA ("reduce-overhead" captures CUDA graphs; "default" does not)"""
     wandb_project: str | None
     """also log to this Weights & Biases project (needs wandb installed)"""

@@ -1,5 +1,6 @@
 """hparams.yaml holds no stale entries, and each script resolves its layers as documented."""
 
+import typing
 from pathlib import Path
 
 import pytest
@@ -136,3 +137,19 @@ def test_a_number_that_yaml_reads_as_text_and_a_bool_for_an_int_are_named(tmp_pa
         path.write_text(yaml.safe_dump(spec))
         with pytest.raises(module.ConfigError, match=r"^hparams\.yaml: episode_length must be int \| None, got True$"):
             module.check_types(module.load_layers("Pendulum-v1", "gymnasium", path), "hparams.yaml")
+
+
+def test_compile_mode_is_one_torch_knows_and_a_typo_is_refused_before_any_env_starts(tmp_path):
+    from torch._inductor import list_mode_options
+
+    spec = yaml.safe_load(yaml.safe_dump(SPEC))
+    spec["tasks"]["Pendulum-v1"]["compile_mode"] = "reduce_overhead"
+    path = tmp_path / "hparams.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    for module in SCRIPTS.values():
+        choices = typing.get_args(typing.get_type_hints(module.Args)["compile_mode"])
+        assert set(choices) <= set(list_mode_options())  # torch.compile(mode=...) raises on any other
+        with pytest.raises(module.ConfigError) as error:
+            module.check_types(module.load_layers("Pendulum-v1", "gymnasium", path), "hparams.yaml")
+        assert str(error.value).startswith("hparams.yaml: compile_mode must be typing.Literal['default', ")
+        assert str(error.value).endswith("got 'reduce_overhead'")

@@ -106,7 +106,8 @@ class Args:
     transitions: GiBs). Resumed with an empty buffer, a trained policy can collapse for a while
     (README, Run directory)"""
     render_interval: int
-    """iterations between MP4 videos of an evaluation episode (0: none)"""
+    """iterations between MP4 videos of an evaluation episode (0: none); videos are recorded at
+    evaluations, so a multiple of eval_interval (with eval_interval 0: the final evaluation's)"""
     compile: Literal["auto", "on", "off"]
     """torch.compile the update and policy functions; auto: on for CUDA, off for CPU"""
     amp: Literal["auto", "on", "off"]
@@ -338,6 +339,9 @@ def validate(args: Args) -> None:
         (args.actor_init_scale >= 0, f"--actor-init-scale must be >= 0, got {args.actor_init_scale}"),
         (min(args.log_interval, args.eval_interval, args.save_interval, args.render_interval) >= 0,
          "intervals must be >= 0"),
+        (not (args.render_interval and args.eval_interval) or args.render_interval % args.eval_interval == 0,
+         f"--render-interval {args.render_interval} must be a multiple of --eval-interval {args.eval_interval}: "
+         "videos are recorded at evaluations"),
     ]
     for ok, message in checks:
         if not ok:

@@ -345,6 +345,8 @@ def run_bad(argv, capsys):
         (["--init-alpha", "inf"], "--init-alpha must be a finite number, got inf"),
         (["--target-entropy-scale", "nan"], "--target-entropy-scale must be a finite number, got nan"),
         (["--actor-lr", "1e-3", "--critic-lr-end", "nan"], "--critic-lr-end must be a finite number, got nan"),
+        (["--eval-interval", "5000", "--render-interval", "3000"],
+         "--render-interval 3000 must be a multiple of --eval-interval 5000: videos are recorded at evaluations"),
         (["--alpha-lr", "-1"], "learning rates must be >= 0"),
         (["--max-wall-time-s", "-1"], "--max-wall-time-s must be >= 0 (0: no limit), got -1.0"),
         (["--domain-randomization"], "--domain-randomization True is not supported by gymnasium envs"),

@@ -85,6 +85,8 @@ def run_bad(argv, capsys):
         (["--weight-decay", "-1"], "--weight-decay must be >= 0, got -1.0"),
         (["--max-grad-norm", "-1"], "--max-grad-norm must be >= 0 (0: no clipping), got -1.0"),
         (["--actor-init-scale", "-1"], "--actor-init-scale must be >= 0, got -1.0"),
+        (["--eval-interval", "5000", "--render-interval", "3000"],
+         "--render-interval 3000 must be a multiple of --eval-interval 5000: videos are recorded at evaluations"),
         (["--noise-clip", "-0.5"], "--policy-noise and --noise-clip must be >= 0, got 0.001 and -0.5"),
         # min(lrs) >= 0 let a NaN through when it was not the first; NaN actions then crashed the projection
         (["--actor-lr-end", "nan"], "--actor-lr-end must be a finite number, got nan"),

@@ -326,6 +326,8 @@ def run_bad(argv, capsys):
         (["--episode-length", "0"], "--episode-length must be positive (or unset for the task's own), got 0"),
         (["--schedule", "adaptive", "--learning-rate", "0.1"],
          "--learning-rate 0.1 must lie in [--min-lr, --max-lr] = [1e-05, 0.01] for the adaptive schedule"),
+        (["--eval-interval", "5000", "--render-interval", "3000"],
+         "--render-interval 3000 must be a multiple of --eval-interval 5000: videos are recorded at evaluations"),
         (["--gae-lambda", "1.5"], "--gae-lambda must be in [0, 1], got 1.5"),
         (["--ent-coef", "nan"], "--ent-coef must be a finite number, got nan"),
         (["--init-noise-std", "inf"], "--init-noise-std must be a finite number, got inf"),

@@ -999,8 +999,9 @@ def evaluate(agent: FastTD3, eval_envs, record: bool,
         critic_obs = infos["critic_obs"]
         if finished.all() or interrupt:
             break
-    # envs still running at the cap count with their return so far
+    # envs still running at the cap count with their return and length so far
     returns = torch.where(finished, returns, infos["episode_return"])
+    lengths = torch.where(finished, lengths, infos["episode_length"].float())
     return returns.mean().item(), lengths.mean().item(), frames
 
 

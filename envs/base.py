@@ -28,8 +28,8 @@ suite an env comes from. Shapes, with N = num_envs:
                                         first observation of the next episode.
         "final_critic_obs" float32 [N, num_critic_obs]  the same for the critic.
         "episode_return"   float32 [N]  undiscounted return of the episode that just ended
-                                        (meaningful where ``dones``)
-        "episode_length"   int64/float [N]  its length in env steps (meaningful where ``dones``)
+                                        where ``dones``; elsewhere, of the running one so far
+        "episode_length"   int64/float [N]  its length in env steps (the same way)
         "log"              dict[str, float32 tensor [] or [N]]  suite-specific diagnostics
                                         (reward terms, ...). They stay on the device; average
                                         them only at logging intervals.

@@ -75,6 +75,24 @@ def test_a_stop_signal_cuts_an_evaluation_short(monkeypatch, module, tiny, per_i
 
 
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_an_evaluation_of_envs_without_a_time_limit_stops_at_1000_steps(monkeypatch, module, tiny, per_iteration):
+    args = module.parse_args(["--env", "Pendulum-v1", *tiny])[0]
+    agent_class = {fast_td3: "FastTD3", fast_sac: "FastSAC", ppo_baseline: "PPO"}[module]
+    agent = getattr(module, agent_class)(args, 3, 3, 1, "cpu")
+    envs = make_env("Pendulum-v1", 2, 0, "cpu", episode_length=5000)
+    envs.max_episode_length = 0  # what a VecEnv reports for a task that has no time limit
+    rewards = []
+    step = type(envs).step
+    monkeypatch.setattr(type(envs), "step",
+                        lambda self, actions: (lambda out: (rewards.append(out[1]), out)[1])(step(self, actions)))
+    policy = [agent.act] if module is ppo_baseline else []
+    mean_return, mean_length, _ = module.evaluate(agent, *policy, envs, False)
+    assert len(rewards) == 1000 and mean_length == 1000  # neither env ended: both count at the cap
+    assert mean_return == pytest.approx(torch.stack(rewards).sum(0).mean().item(), rel=1e-5)
+    envs.close()
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
 def test_the_progress_bar_keeps_the_newest_evaluation_until_the_next(tmp_path, capsys, monkeypatch, module, tiny,
                                                                      per_iteration):
     """metrics.csv has an eval_return only in an evaluation's row; the bar keeps showing it."""

@@ -132,7 +132,7 @@ class Args:
     buffer_size: int
     """replay capacity per env; the buffer holds buffer_size x num_envs transitions on the device"""
     learning_starts: int
-    """iterations of data collection before the first update"""
+    """iterations of data collection before the first update (at least num_steps: a whole n-step window)"""
     num_updates: int
     """critic updates per iteration"""
     num_steps: int

@@ -125,13 +125,19 @@ def resolve_num_workers(num_envs: int, num_workers: int | None = None) -> int:
     return num_workers
 
 
-def _check_robot_model(canonical: str, options: dict[str, Any]) -> None:
+def _check_robot_model(canonical: str, suite: str, options: dict[str, Any]) -> None:
     # here in the main process: raised in a SubprocVecEnv worker, the same EnvError would reach the
     # user as that worker's traceback and a broken pipe
     if canonical.startswith("HBLike-"):
         from envs.hblike import robot
 
         robot.scene_file(options.get("menagerie_path"))
+    if suite == "playground" and options.get("menagerie_path") is not None:
+        from envs.playground import needs_menagerie
+
+        if not needs_menagerie(canonical):  # the path would be ignored, however wrong
+            raise EnvError(f"{canonical} loads no Menagerie robot (the DM Control suite ships its models); "
+                           "leave --menagerie-path unset")
 
 
 def _checked(name: str, options: dict[str, Any]) -> tuple[str, str, set[str]]:
@@ -143,7 +149,7 @@ def _checked(name: str, options: dict[str, Any]) -> tuple[str, str, set[str]]:
     episode_length = options.get("episode_length")
     if episode_length is not None and episode_length < 1:
         raise EnvError(f"--episode-length must be positive (or unset for the task's own), got {episode_length}")
-    _check_robot_model(canonical, options)
+    _check_robot_model(canonical, suite, options)
     return canonical, suite, supported
 
 

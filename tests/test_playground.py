@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 
-from envs import EnvError, make_env, resolve_env
+from envs import EnvError, check_env_options, make_env, resolve_env
 from envs.menagerie import missing_message
 from envs.playground import TUNED_REWARD_SCALES, PlaygroundVecEnv, task_config
 
@@ -336,6 +336,13 @@ def test_missing_menagerie_gives_the_message(monkeypatch, tmp_path):
     assert str(raised.value) == missing_message("booster_t1")
     with pytest.raises(EnvError, match="no unitree_g1/ folder"):
         make_env("G1JoystickFlat", 2, seed=0, menagerie_path=str(tmp_path))
+    # a task whose models ship with Playground would ignore the path, however wrong: refused
+    for build in (lambda **options: make_env("CartpoleBalance", 2, seed=0, **options),
+                  lambda **options: check_env_options("CartpoleBalance", num_envs=2, **options)):
+        with pytest.raises(EnvError) as raised:
+            build(menagerie_path=str(tmp_path / "no-menagerie"))
+        assert str(raised.value) == ("CartpoleBalance loads no Menagerie robot (the DM Control suite ships its "
+                                     "models); leave --menagerie-path unset")
 
 
 def test_tuned_reward_and_push_options():

@@ -1325,6 +1325,10 @@ def main(argv: list[str] | None = None) -> dict:
         return train(args, checkpoint)
     except (ConfigError, EnvError) as error:  # train() raises EnvError only while building envs
         sys.exit(f"fast_sac.py: error: {error}")
+    except KeyboardInterrupt:  # Ctrl-C outside the training loop, which catches it itself (env start-up, compiles)
+        print("\nfast_sac.py: interrupted outside the training loop; checkpoints written so far are kept",
+              file=sys.stderr)
+        sys.exit(128 + signal.SIGINT)
 
 
 if __name__ == "__main__":

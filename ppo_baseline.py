@@ -1110,6 +1110,10 @@ def main(argv: list[str] | None = None) -> dict:
         return train(args, checkpoint)
     except EnvError as error:  # raised while building the envs (a missing robot model, say): before any output
         sys.exit(f"{SCRIPT}: error: {error}")
+    except KeyboardInterrupt:  # Ctrl-C outside the training loop, which catches it itself (env start-up, compiles)
+        print("\nppo_baseline.py: interrupted outside the training loop; checkpoints written so far are kept",
+              file=sys.stderr)
+        sys.exit(128 + signal.SIGINT)
 
 
 if __name__ == "__main__":

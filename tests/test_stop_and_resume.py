@@ -75,6 +75,20 @@ def test_a_stop_signal_cuts_an_evaluation_short(monkeypatch, module, tiny, per_i
 
 
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_ctrl_c_while_the_envs_start_ends_with_one_line(tmp_path, capsys, monkeypatch, module, tiny, per_iteration):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt  # what Ctrl-C raises in the middle of a JAX compile or a worker start
+
+    monkeypatch.setattr(module, "make_env", interrupted)
+    with pytest.raises(SystemExit) as stop:
+        module.main(["--env", "Pendulum-v1", "--out", str(tmp_path / "run"), *tiny])
+    assert stop.value.code == 128 + signal.SIGINT
+    name = "ppo_baseline" if module is ppo_baseline else module.ALGORITHM
+    assert capsys.readouterr().err == (f"\n{name}.py: interrupted outside the training loop; checkpoints written "
+                                       "so far are kept\n")
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
 def test_an_evaluation_of_envs_without_a_time_limit_stops_at_1000_steps(monkeypatch, module, tiny, per_iteration):
     args = module.parse_args(["--env", "Pendulum-v1", *tiny])[0]
     agent_class = {fast_td3: "FastTD3", fast_sac: "FastSAC", ppo_baseline: "PPO"}[module]

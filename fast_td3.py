@@ -71,7 +71,8 @@ class Args:
     num_eval_envs: int
     """parallel evaluation envs (a separate env instance; each runs one episode per evaluation)"""
     total_steps: int
-    """environment steps to train for, summed over all envs (iterations = total_steps / num_envs)"""
+    """environment steps to train for, summed over all envs, in whole iterations (iterations =
+    total_steps // num_envs, rounded down)"""
     max_wall_time_s: float
     """also stop once training has taken this many seconds, summed over resumes (0: no limit);
     the clock (wall_time_s in metrics.csv) leaves out evaluations and checkpoint writes"""
@@ -1030,11 +1031,12 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     noise = ExplorationNoise(args.num_envs, args.std_min, args.std_max, device)
     buffer = ReplayBuffer(args.num_envs, args.buffer_size, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
     counters = {"iteration": 0, "env_steps": 0, "updates": 0, "wall_time_s": 0.0}
+    total_steps = args.total_steps // args.num_envs * args.num_envs  # whole iterations, rounded down
     if checkpoint is not None:
         agent.load_full_state(checkpoint["agent"])
         counters.update(checkpoint["counters"])
         # the schedule from this run's flags (--critic-lr, --total-steps, ...) from the first update on
-        agent.set_learning_rates(counters["env_steps"] / args.total_steps)
+        agent.set_learning_rates(counters["env_steps"] / total_steps)
         restore_rng(checkpoint["rng"])
         if "replay_buffer" in checkpoint:
             try:
@@ -1064,11 +1066,11 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     with open(run_dir / "config.yaml", "w") as f:
         yaml.safe_dump({k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(args).items()}, f)
     logger = MetricsLogger(run_dir, args, counters["env_steps"] if checkpoint is not None else None)
-    print(f"{ALGORITHM}: {args.env} on {device}, {args.num_envs} envs, {args.total_steps} env steps -> {run_dir}")
+    print(f"{ALGORITHM}: {args.env} on {device}, {args.num_envs} envs, {total_steps} env steps -> {run_dir}")
 
     from tqdm import tqdm
 
-    progress = tqdm(total=args.total_steps, initial=counters["env_steps"], unit="step", unit_scale=True,
+    progress = tqdm(total=total_steps, initial=counters["env_steps"], unit="step", unit_scale=True,
                     dynamic_ncols=True, mininterval=1.0)
     clock_start = time.perf_counter()
     obs, critic_obs = envs.reset()  # the first reset (and its compile) counts as training time
@@ -1115,7 +1117,7 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
             return eval_return, eval_length
 
         # The loop ends only where done_training is decided, so its last iteration evaluates.
-        done_training = counters["env_steps"] >= args.total_steps or budget_spent(counters["wall_time_s"])
+        done_training = counters["env_steps"] >= total_steps or budget_spent(counters["wall_time_s"])
         # A stop signal during the final evaluation leaves a step_*.pt with the training done, so the
         # loop below never runs on resume: run (and log) that evaluation here, training no further.
         # final.pt's was logged already. Cut short again, it stays owed (the step_*.pt below).
@@ -1157,14 +1159,14 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
                     if actor_step:
                         update_metrics.update({k: v.clone() for k, v in update_actor(batch).items()})
                     agent.soft_update(actor_too=actor_step and args.use_target_actor)
-                agent.set_learning_rates(counters["env_steps"] / args.total_steps)
+                agent.set_learning_rates(counters["env_steps"] / total_steps)
             counters["iteration"] = iteration = iteration + 1
             counters["env_steps"] += args.num_envs
             env_steps = counters["env_steps"]
             progress.update(args.num_envs)
             interval_iterations += 1
 
-            done_training = env_steps >= args.total_steps or budget_spent(
+            done_training = env_steps >= total_steps or budget_spent(
                 counters["wall_time_s"] + time.perf_counter() - iteration_start
             )
             if args.eval_interval and iteration % args.eval_interval == 0 or done_training:

@@ -86,8 +86,8 @@ class Args:
     num_eval_envs: int
     """parallel evaluation envs (a separate env instance; each runs one episode per evaluation)"""
     total_steps: int
-    """environment steps to train for, summed over all envs
-    (iterations = total_steps / (num_envs x num_steps_per_env))"""
+    """environment steps to train for, summed over all envs, in whole iterations (iterations =
+    total_steps // (num_envs x num_steps_per_env), rounded down)"""
     max_wall_time_s: float
     """also stop once training has taken this many seconds, summed over resumes (0: no limit);
     the clock (wall_time_s in metrics.csv) leaves out evaluations and checkpoint writes"""

@@ -75,6 +75,14 @@ def test_a_stop_signal_cuts_an_evaluation_short(monkeypatch, module, tiny, per_i
 
 
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_total_steps_count_whole_iterations_rounded_down_in_every_script(tmp_path, module, tiny, per_iteration):
+    out = tmp_path / "run"
+    module.main(["--env", "Pendulum-v1", "--total-steps", str(3 * per_iteration - 1), "--out", str(out),
+                 "--log-interval", "1", "--eval-interval", "0", "--save-interval", "0", *tiny])
+    assert env_steps_column(out / "metrics.csv")[-1] == 2 * per_iteration  # fast_td3.py used to run a third
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
 def test_ctrl_c_while_the_envs_start_ends_with_one_line(tmp_path, capsys, monkeypatch, module, tiny, per_iteration):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt  # what Ctrl-C raises in the middle of a JAX compile or a worker start

@@ -38,29 +38,33 @@ def command_for(script: str, run_dir: Path, env: str, budget_s: float, extra: li
     base = [sys.executable, str(REPO / f"{script}.py")]
     final = checkpoints / "final.pt"
     partial = sorted(checkpoints.glob("step_*.pt"), key=lambda p: int(p.stem.removeprefix("step_")))
-    # A finished run continued under a larger budget and stopped again leaves a step_*.pt newer
-    # than its final.pt: that is where it goes on from.
-    if final.exists() and not (partial and partial[-1].stat().st_mtime > final.stat().st_mtime):
-        if budget_s > finished_budget(final, run_dir, script):  # a larger budget continues the finished run
-            return [*base, "--resume", str(final), "--max-wall-time-s", str(budget_s)]
-        return None
+    if final.exists():
+        final_iteration, final_budget = iteration_and_budget(final, run_dir, script)
+        # A finished run continued under a larger budget and stopped again leaves a step_*.pt past
+        # its final.pt: it goes on from there. (Iterations, not file times: a copy reorders those.)
+        if not (partial and iteration_and_budget(partial[-1], run_dir, script)[0] > final_iteration):
+            if budget_s > final_budget:  # a larger budget continues the finished run
+                return [*base, "--resume", str(final), "--max-wall-time-s", str(budget_s)]
+            return None
     if partial:
         return [*base, "--resume", str(partial[-1]), "--max-wall-time-s", str(budget_s)]
     return [*base, "--env", env, "--out", str(run_dir), "--max-wall-time-s", str(budget_s), *extra]
 
 
-def finished_budget(final: Path, run_dir: Path, script: str) -> float:
-    """The --max-wall-time-s a final.pt was written under (inf where it had none: it ran to
-    --total-steps), read from the checkpoint itself: config.yaml is rewritten as soon as a run
-    starts, so after a continuation that died early it names a budget that was never reached."""
+def iteration_and_budget(checkpoint: Path, run_dir: Path, script: str) -> tuple[int, float]:
+    """The iteration a checkpoint was written at and the --max-wall-time-s it ran under (inf where
+    it had none: it ran to --total-steps), read from the checkpoint itself: config.yaml is
+    rewritten as soon as a run starts, so after a continuation that died early it names a budget
+    that was never reached."""
     import torch
 
     try:
-        budget = torch.load(final, map_location="cpu", weights_only=False)["config"]["max_wall_time_s"]
+        saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        iteration, budget = int(saved["counters"]["iteration"]), saved["config"]["max_wall_time_s"]
     except Exception as error:  # unreadable, truncated, or not one of the scripts' checkpoints
-        raise SystemExit(f"reproduce: cannot read the budget of {final} ({type(error).__name__}: {error}); "
+        raise SystemExit(f"reproduce: cannot read {checkpoint} ({type(error).__name__}: {error}); "
                          f"move {run_dir} aside to start {script} again") from None
-    return float(budget) if budget else math.inf
+    return iteration, float(budget) if budget else math.inf
 
 
 def run(command: list[str]) -> int:

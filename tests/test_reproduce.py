@@ -56,23 +56,30 @@ def test_a_partial_run_resumes_from_its_newest_checkpoint(tmp_path):
     assert command[1:] == [str(SCRIPT.parents[1] / "fast_td3.py"), "--resume", str(checkpoints / "step_10.pt"),
                            "--max-wall-time-s", "60"]
     final = checkpoints / "final.pt"
-    torch.save({"config": {"max_wall_time_s": 60.0}}, final)  # the part of a checkpoint reproduce reads
+
+    def write(path, iteration, budget):  # the parts of a checkpoint reproduce reads
+        torch.save({"counters": {"iteration": iteration}, "config": {"max_wall_time_s": budget}}, path)
+
+    write(final, 12, 60.0)
+    for steps in (9, 10, 2):
+        write(checkpoints / f"step_{steps}.pt", steps, 60.0)
     # config.yaml names the budget of the latest start, which may have died before any checkpoint
     (tmp_path / "fast_td3" / "config.yaml").write_text("max_wall_time_s: 90\n")
     assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, []) is None
     assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 90, [])[2:] == [
         "--resume", str(final), "--max-wall-time-s", "90"]  # a larger budget continues it
-    # ... and when that continuation is stopped, its step checkpoint is newer than final.pt
+    os.utime(final, (1, 1))  # older than the step checkpoints, as a copy in name order leaves it
+    assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, []) is None
+    # ... and when that continuation is stopped, its step checkpoint is past final.pt
     later = checkpoints / "step_20.pt"
-    later.touch()
-    os.utime(later, (final.stat().st_mtime + 5, final.stat().st_mtime + 5))
+    write(later, 20, 90.0)
     assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 90, [])[2:] == [
         "--resume", str(later), "--max-wall-time-s", "90"]
     later.unlink()
-    torch.save({"config": {"max_wall_time_s": 0.0}}, final)  # no budget: it ran to --total-steps
+    write(final, 12, 0.0)  # no budget: it ran to --total-steps
     assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 1e9, []) is None
     final.write_bytes(b"torn")
-    with pytest.raises(SystemExit, match=rf"^reproduce: cannot read the budget of {re.escape(str(final))} "
+    with pytest.raises(SystemExit, match=rf"^reproduce: cannot read {re.escape(str(final))} "
                        rf"\(.*\); move {re.escape(str(tmp_path / 'fast_td3'))} aside to start fast_td3 again$"):
         reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 90, [])
     fresh = reproduce.command_for("fast_sac", tmp_path / "fast_sac", "Pendulum-v1", 60, ["--seed", "2"])

@@ -144,7 +144,8 @@ class Args:
     buffer_size: int
     """replay capacity per env; the buffer holds buffer_size x num_envs transitions on the device"""
     learning_starts: int
-    """iterations of data collection (with the initial, near-zero-mean policy) before the first update"""
+    """iterations of data collection (with the initial, near-zero-mean policy) before the first update
+    (at least num_steps: a whole n-step window)"""
     num_updates: int
     """critic updates per iteration"""
     num_steps: int
@@ -300,10 +301,12 @@ def env_options_of(args: Args) -> dict:
 def validate(args: Args) -> None:
     """Impossible values, each with the fix."""
     # NaN passes every comparison below that it is not the first operand of, and inf learning
-    # rates, supports or noise scales turn the first update into NaNs far from the flag.
+    # rates, supports or noise scales turn the first update into NaNs far from the flag. (inf is
+    # a limit's "none" for the wall-clock budget and gradient clipping; NaN is refused below.)
     for field in dataclasses.fields(args):
         value = getattr(args, field.name)
-        if isinstance(value, float) and not math.isfinite(value) and field.name != "max_wall_time_s":
+        if isinstance(value, float) and not math.isfinite(value) and not (
+                value == math.inf and field.name in ("max_wall_time_s", "max_grad_norm")):
             raise ConfigError(f"--{field.name.replace('_', '-')} must be a finite number, got {value}")
     checks = [
         (0 <= args.seed < 2**32, f"--seed must be in [0, 2**32), got {args.seed}"),

@@ -285,10 +285,12 @@ def env_options_of(args: Args) -> dict:
 def validate(args: Args) -> None:
     """Impossible values, each with the fix."""
     # NaN passes every comparison below that it is not the first operand of, and inf learning
-    # rates, supports or noise scales turn the first update into NaNs far from the flag.
+    # rates, supports or noise scales turn the first update into NaNs far from the flag. (inf is
+    # a limit's "none" for the wall-clock budget and gradient clipping; NaN is refused below.)
     for field in dataclasses.fields(args):
         value = getattr(args, field.name)
-        if isinstance(value, float) and not math.isfinite(value) and field.name != "max_wall_time_s":
+        if isinstance(value, float) and not math.isfinite(value) and not (
+                value == math.inf and field.name in ("max_wall_time_s", "max_grad_norm")):
             raise ConfigError(f"--{field.name.replace('_', '-')} must be a finite number, got {value}")
     rollout = args.num_envs * args.num_steps_per_env
     checks = [
@@ -1104,11 +1106,8 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     try:
         args, checkpoint = parse_args(argv)
-    except (ConfigError, EnvError) as error:
-        sys.exit(f"{SCRIPT}: error: {error}")
-    try:
         return train(args, checkpoint)
-    except EnvError as error:  # raised while building the envs (a missing robot model, say): before any output
+    except (ConfigError, EnvError) as error:  # train() raises EnvError only while building envs
         sys.exit(f"{SCRIPT}: error: {error}")
     except KeyboardInterrupt:  # Ctrl-C outside the training loop, which catches it itself (env start-up, compiles)
         print("\nppo_baseline.py: interrupted outside the training loop; checkpoints written so far are kept",

@@ -137,7 +137,7 @@ def _check_robot_model(canonical: str, suite: str, options: dict[str, Any]) -> N
 
         if not needs_menagerie(canonical):  # the path would be ignored, however wrong
             raise EnvError(f"{canonical} loads no Menagerie robot (the DM Control suite ships its models); "
-                           "leave --menagerie-path unset")
+                           "leave --menagerie-path unset (--menagerie-path None clears a resumed run's)")
 
 
 def _checked(name: str, options: dict[str, Any]) -> tuple[str, str, set[str]]:

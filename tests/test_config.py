@@ -153,3 +153,14 @@ def test_compile_mode_is_one_torch_knows_and_a_typo_is_refused_before_any_env_st
             module.check_types(module.load_layers("Pendulum-v1", "gymnasium", path), "hparams.yaml")
         assert str(error.value).startswith("hparams.yaml: compile_mode must be typing.Literal['default', ")
         assert str(error.value).endswith("got 'reduce_overhead'")
+
+
+def test_inf_is_accepted_only_where_it_means_no_limit():
+    for module in SCRIPTS.values():
+        args, _ = module.parse_args(["--env", "Pendulum-v1", "--max-wall-time-s", "inf", "--max-grad-norm", "inf"])
+        assert args.max_wall_time_s == args.max_grad_norm == float("inf")
+        for flag in ("--max-grad-norm", "--max-wall-time-s"):
+            with pytest.raises(module.ConfigError):
+                module.parse_args(["--env", "Pendulum-v1", flag, "nan"])
+        with pytest.raises(module.ConfigError, match=r"^--gamma must be a finite number, got inf$"):
+            module.parse_args(["--env", "Pendulum-v1", "--gamma", "inf"])

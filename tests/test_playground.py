@@ -342,7 +342,8 @@ def test_missing_menagerie_gives_the_message(monkeypatch, tmp_path):
         with pytest.raises(EnvError) as raised:
             build(menagerie_path=str(tmp_path / "no-menagerie"))
         assert str(raised.value) == ("CartpoleBalance loads no Menagerie robot (the DM Control suite ships its "
-                                     "models); leave --menagerie-path unset")
+                                     "models); leave --menagerie-path unset (--menagerie-path None clears a "
+                                     "resumed run's)")
 
 
 def test_tuned_reward_and_push_options():

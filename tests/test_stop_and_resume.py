@@ -89,11 +89,21 @@ def test_ctrl_c_while_the_envs_start_ends_with_one_line(tmp_path, capsys, monkey
 
     monkeypatch.setattr(module, "make_env", interrupted)
     with pytest.raises(SystemExit) as stop:
-        module.main(["--env", "Pendulum-v1", "--out", str(tmp_path / "run"), *tiny])
+        try:
+            module.main(["--env", "Pendulum-v1", "--out", str(tmp_path / "run"), *tiny])
+        except KeyboardInterrupt:  # escaping, it would stop pytest itself
+            pytest.fail("KeyboardInterrupt escaped main()")
     assert stop.value.code == 128 + signal.SIGINT
     name = "ppo_baseline" if module is ppo_baseline else module.ALGORITHM
     assert capsys.readouterr().err == (f"\n{name}.py: interrupted outside the training loop; checkpoints written "
                                        "so far are kept\n")
+    monkeypatch.setattr(module, "load_checkpoint", interrupted)  # Ctrl-C while a checkpoint loads
+    with pytest.raises(SystemExit) as stop:
+        try:
+            module.main(["--resume", str(tmp_path / "step_8.pt")])
+        except KeyboardInterrupt:
+            pytest.fail("KeyboardInterrupt escaped main()")
+    assert stop.value.code == 128 + signal.SIGINT
 
 
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)

@@ -6,9 +6,9 @@ next to the FastTD3 report's curves.
 
 Each script runs in ``OUT/<script>`` with ``--max-wall-time-s BUDGET`` (its ``wall_time_s`` clock:
 compiles count, evaluations do not), one after the other. Run the same command again after an
-interruption: a script whose run has ``checkpoints/final.pt`` is done and skipped (continued, with
-a larger ``--budget-s``), one with a ``step_*.pt`` checkpoint resumes from its newest, one that
-never wrote a checkpoint is moved aside and starts again, the rest start. SIGTERM or Ctrl-C is
+interruption: a script whose furthest checkpoint is ``checkpoints/final.pt`` is done and skipped
+(continued, with a larger ``--budget-s``), one whose furthest is a ``step_*.pt`` resumes from it,
+one that never wrote a checkpoint is moved aside and starts again, the rest start. SIGTERM or Ctrl-C is
 passed on to the running script, which writes a checkpoint and stops; so is the script's exit
 status. Flags after ``--`` go to every script that starts (they must be flags all of them know, for example
 ``--seed 2``). With ``--reference``, writes ``OUT/curves.png`` and prints every curve read off at

@@ -172,6 +172,9 @@ def test_resume_refuses_a_different_architecture_and_accepts_more_envs(tmp_path,
             in capsys.readouterr().out)
     # final.pt was written again without a buffer: the 2-env one must not pair with it any more
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["final.pt"]
+    # 200 is no multiple of 3: whole iterations from there, and never past --total-steps (not 212)
+    row = fast_td3.main(["--resume", checkpoint, "--num-envs", "3", "--total-steps", "210", "--save-buffer", "never"])
+    assert row["env_steps"] == 209 and row["iteration"] == 78
 
 
 def test_corrupt_replay_buffer_is_refused_and_left_alone(tmp_path, capsys):

@@ -1033,14 +1033,13 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     noise = ExplorationNoise(args.num_envs, args.std_min, args.std_max, device)
     buffer = ReplayBuffer(args.num_envs, args.buffer_size, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
     counters = {"iteration": 0, "env_steps": 0, "updates": 0, "wall_time_s": 0.0}
+    # Whole iterations, rounded down, counted from where a resumed run is (--num-envs may change on
+    # resume, so its env steps need not be a multiple of this run's): never past --total-steps.
+    start = checkpoint["counters"]["env_steps"] if checkpoint is not None else 0
+    total_steps = start + max(0, args.total_steps - start) // args.num_envs * args.num_envs
     if checkpoint is not None:
         agent.load_full_state(checkpoint["agent"])
         counters.update(checkpoint["counters"])
-    # Whole iterations, rounded down, counted from where a resumed run is (--num-envs may change on
-    # resume, so its env steps need not be a multiple of this run's): never past --total-steps.
-    start = counters["env_steps"]
-    total_steps = start + max(0, args.total_steps - start) // args.num_envs * args.num_envs
-    if checkpoint is not None:
         # the schedule from this run's flags (--critic-lr, --total-steps, ...) from the first update on
         agent.set_learning_rates(counters["env_steps"] / total_steps)
         restore_rng(checkpoint["rng"])

@@ -33,7 +33,7 @@ LABELS = {"fast_td3": "FastTD3", "fast_sac": "FastSAC", "ppo_baseline": "PPO"}
 
 def command_for(script: str, run_dir: Path, env: str, budget_s: float, extra: list[str]) -> list[str] | None:
     """The command that continues ``script``'s run in ``run_dir`` up to ``budget_s``; None when it
-    is finished (its newest checkpoint is a final.pt written under this budget or a larger one)."""
+    is finished (its furthest checkpoint is a final.pt written under this budget or a larger one)."""
     checkpoints = run_dir / "checkpoints"
     base = [sys.executable, str(REPO / f"{script}.py")]
     final = checkpoints / "final.pt"

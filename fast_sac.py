@@ -355,23 +355,31 @@ def validate(args: Args) -> None:
     if args.wandb_project and importlib.util.find_spec("wandb") is None:
         raise ConfigError("--wandb-project needs wandb, which is not installed: pip install -e '.[wandb]'")
     check_env_options(args.env, num_envs=args.num_envs, **env_options_of(args))
+    # A resumed run continues in its checkpoint's run directory (<run>/checkpoints/<file>.pt), unless
+    # --out names another; a checkpoint kept anywhere else has no run directory of its own, and its
+    # grandparent folder may be another run's.
+    in_run_dir = bool(args.resume) and Path(args.resume).resolve().parent.name == "checkpoints"
+    if args.resume and not in_run_dir and not args.out:
+        raise ConfigError(f"{args.resume} is not in a run's checkpoints/ folder, so there is no run directory "
+                          "to continue; pass --out DIR for the resumed run")
     if args.out:  # a resume may continue its own run directory, never write into another run's
         existing = Path(args.out)
         nearest = next(p for p in (existing.absolute(), *existing.absolute().parents) if p.exists())
         if not (nearest.is_dir() and os.access(nearest, os.W_OK | os.X_OK)):
             raise ConfigError(f"--out {args.out} cannot be created: {nearest} is not a writable directory; "
                               "pass another --out")
-        own_run = args.resume and existing.resolve() == run_dir_of(args.resume)
+        own_run = in_run_dir and existing.resolve() == run_dir_of(args.resume)
         if not own_run and ((existing / "metrics.csv").exists() or any((existing / "checkpoints").glob("*.pt"))):
             raise ConfigError(f"--out {args.out} already holds a run; continue it with --resume "
                               f"{existing / 'checkpoints'}/<checkpoint>.pt, or pass a new --out")
 
 
 # What the networks' shapes and inputs depend on (obs_normalization: they learnt on normalised
-# observations), and num_envs, which turns the iteration counter into env steps (step_<env
-# steps>.pt, metrics.csv): a resumed run must keep them.
+# observations), actor_init_scale, which only a new run's first weights use, and num_envs, which
+# turns the iteration counter into env steps (step_<env steps>.pt, metrics.csv): a resumed run
+# must keep them.
 FIXED_ON_RESUME = ("env", "num_envs", "actor_hidden_dims", "critic_hidden_dims", "num_atoms", "v_min", "v_max",
-                   "obs_normalization")
+                   "obs_normalization", "actor_init_scale")
 
 
 def run_dir_of(checkpoint_path: str | Path) -> Path:
@@ -612,6 +620,17 @@ def project_distribution(
 # ----------------------------------------------------------------------------------------------
 
 
+def free_memory(device: torch.device) -> int | None:
+    """Bytes free on ``device``: the CUDA allocator's, or the host's available memory (Linux's
+    MemAvailable, which a CPU allocation this large would otherwise overcommit); None where unknown."""
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0]
+    if device.type == "cpu":
+        with contextlib.suppress(OSError, ValueError, StopIteration), open("/proc/meminfo") as f:
+            return 1024 * int(next(line for line in f if line.startswith("MemAvailable:")).split()[1])
+    return None
+
+
 class ReplayBuffer:
     """Per-env ring buffers on the training device, sampled as n-step transitions.
 
@@ -628,7 +647,8 @@ class ReplayBuffer:
         shape = (num_envs, capacity)
         # float32 obs, critic obs, next ones, actions and reward, and two bool flags per transition
         needed = num_envs * capacity * (4 * (2 * (num_obs + num_critic_obs) + num_actions + 1) + 2)
-        if self.device.type == "cuda" and needed > (free := torch.cuda.mem_get_info(self.device)[0]):
+        free = free_memory(self.device)
+        if free is not None and needed > free:
             raise ConfigError(
                 f"the replay buffer ({num_envs} envs x {capacity} steps) needs {needed / 2**30:.1f} GiB but "
                 f"{self.device} has {free / 2**30:.1f} GiB free; lower --buffer-size to at most "

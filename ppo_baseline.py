@@ -180,9 +180,10 @@ class Args:
 
 
 # Fields that shape the networks or the meaning of a checkpoint (num_envs x num_steps_per_env turns
-# the iteration counter into env steps): a resumed run keeps them.
+# the iteration counter into env steps), and init_noise_std, which only a new run's policy starts
+# from: a resumed run keeps them.
 FROZEN_ON_RESUME = ("env", "num_envs", "num_steps_per_env", "actor_hidden_dims", "critic_hidden_dims", "activation",
-                    "obs_normalization")
+                    "obs_normalization", "init_noise_std")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -337,13 +338,20 @@ def validate(args: Args) -> None:
     if args.wandb_project and importlib.util.find_spec("wandb") is None:
         raise ConfigError("--wandb-project needs wandb, which is not installed: pip install -e '.[wandb]'")
     check_env_options(args.env, num_envs=args.num_envs, **env_options_of(args))
+    # A resumed run continues in its checkpoint's run directory (<run>/checkpoints/<file>.pt), unless
+    # --out names another; a checkpoint kept anywhere else has no run directory of its own, and its
+    # grandparent folder may be another run's.
+    in_run_dir = bool(args.resume) and Path(args.resume).resolve().parent.name == "checkpoints"
+    if args.resume and not in_run_dir and not args.out:
+        raise ConfigError(f"{args.resume} is not in a run's checkpoints/ folder, so there is no run directory "
+                          "to continue; pass --out DIR for the resumed run")
     if args.out:  # a resume may continue its own run directory, never write into another run's
         existing = Path(args.out)
         nearest = next(p for p in (existing.absolute(), *existing.absolute().parents) if p.exists())
         if not (nearest.is_dir() and os.access(nearest, os.W_OK | os.X_OK)):
             raise ConfigError(f"--out {args.out} cannot be created: {nearest} is not a writable directory; "
                               "pass another --out")
-        own_run = args.resume and existing.resolve() == run_dir_of(args.resume)
+        own_run = in_run_dir and existing.resolve() == run_dir_of(args.resume)
         if not own_run and ((existing / "metrics.csv").exists() or any((existing / "checkpoints").glob("*.pt"))):
             raise ConfigError(f"--out {args.out} already holds a run; continue it with --resume "
                               f"{existing / 'checkpoints'}/<checkpoint>.pt, or pass a new --out")
@@ -407,7 +415,7 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
             saved = base[key]  # the checkpoint's (hparams.yaml's where an older checkpoint lacks it)
             if getattr(args, key) != saved:
                 raise ConfigError(
-                    f"--{key.replace('_', '-')} cannot change when resuming (the checkpoint has {saved!r}); "
+                    f"--{key.replace('_', '-')} cannot change on resume (the checkpoint has {saved!r}); "
                     "start a new run instead"
                 )
     validate(args)

@@ -1,5 +1,7 @@
 """Unit tests of fast_td3.py's pieces against references computed another way."""
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -94,6 +96,24 @@ def test_a_replay_buffer_too_big_for_the_gpu_stops_with_the_fix(module, monkeypa
     assert str(error.value) == (
         f"the replay buffer (4096 envs x 10240 steps) needs {needed / 2**30:.1f} GiB but cuda has 60.0 GiB "
         f"free; lower --buffer-size to at most {int(10240 * free / needed)} or use fewer --num-envs")
+
+
+@pytest.mark.parametrize("module", [fast_td3, fast_sac])
+def test_a_replay_buffer_too_big_for_host_memory_stops_with_the_fix(module):
+    """On CPU the check reads the host's available memory; the allocation used to fail with torch's
+    allocator traceback, or succeed overcommitted and be killed later."""
+    with open("/proc/meminfo") as f:  # read here independently of the scripts' helper
+        available = 1024 * int(next(line for line in f if line.startswith("MemAvailable:")).split()[1])
+    per_transition = 4 * (2 * (3 + 3) + 1 + 1) + 2  # float32 obs, critic obs, next ones, action, reward; 2 flags
+    capacity = 2 * available // (2 * per_transition)  # twice what the host has, for 2 envs
+    with pytest.raises(module.ConfigError) as error:
+        module.ReplayBuffer(2, capacity, num_obs=3, num_critic_obs=3, num_actions=1, device="cpu")
+    pattern = (rf"the replay buffer \(2 envs x {capacity} steps\) needs {2 * capacity * per_transition / 2**30:.1f} "
+               rf"GiB but cpu has ([0-9.]+) GiB free; lower --buffer-size to at most ([0-9]+) or use fewer --num-envs")
+    match = re.fullmatch(pattern, str(error.value))
+    assert match, str(error.value)
+    assert float(match[1]) == pytest.approx(available / 2**30, rel=0.25)
+    assert int(match[2]) == pytest.approx(capacity / 2, rel=0.25)
 
 
 def reference_n_step(rewards, dones, time_outs, start, n, gamma):

@@ -289,8 +289,9 @@ def test_run_writes_metrics_and_checkpoint_then_resumes(tmp_path, monkeypatch):
 
     # a checkpoint written before a field existed resumes with hparams.yaml's value for its env
     del final["config"]["num_epochs"]
-    torch.save(final, tmp_path / "older.pt")
-    args, _ = ppo_baseline.parse_args(["--resume", str(tmp_path / "older.pt")])
+    (tmp_path / "older" / "checkpoints").mkdir(parents=True)
+    torch.save(final, tmp_path / "older" / "checkpoints" / "older.pt")
+    args, _ = ppo_baseline.parse_args(["--resume", str(tmp_path / "older" / "checkpoints" / "older.pt")])
     assert args.num_epochs == 10 and args.num_minibatches == 2  # hparams.yaml for Pendulum-v1; the checkpoint
 
 
@@ -400,10 +401,10 @@ def test_bad_checkpoints_and_changed_architecture_are_refused(tmp_path, capsys):
     run_dir = tmp_path / "run"
     ppo_baseline.save_checkpoint(run_dir / "checkpoints" / "final.pt", agent, args, {"iteration": 1})
     text = run_bad(["--resume", str(run_dir / "checkpoints" / "final.pt"), "--actor-hidden-dims", "32"], capsys)
-    assert text == ("ppo_baseline.py: error: --actor-hidden-dims cannot change when resuming (the checkpoint has "
+    assert text == ("ppo_baseline.py: error: --actor-hidden-dims cannot change on resume (the checkpoint has "
                     "(16,)); start a new run instead")
     text = run_bad(["--resume", str(run_dir / "checkpoints" / "final.pt"), "--env", "HalfCheetah-v5"], capsys)
-    assert "--env cannot change when resuming (the checkpoint has 'Pendulum-v1')" in text
+    assert "--env cannot change on resume (the checkpoint has 'Pendulum-v1')" in text
     assert sorted(p.name for p in run_dir.rglob("*")) == ["checkpoints", "final.pt"]
 
 

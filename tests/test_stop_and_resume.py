@@ -307,6 +307,49 @@ def test_a_moved_run_resumes_where_it_now_is_and_never_into_another_run(tmp_path
     assert {path: path.read_bytes() for path in original.rglob("*") if path.is_file()} == before
 
 
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_a_checkpoint_kept_outside_a_run_directory_needs_an_out(tmp_path, capsys, module, tiny, per_iteration):
+    """Its grandparent folder is no run directory of its own: resuming into it overwrote another
+    run's metrics.csv there."""
+    module.main(["--env", "Pendulum-v1", "--total-steps", str(2 * per_iteration), "--out", str(tmp_path / "run"),
+                 *tiny])
+    downloads = tmp_path / "other_run" / "downloads"
+    downloads.mkdir(parents=True)
+    (tmp_path / "other_run" / "metrics.csv").write_text("env_steps,eval_return\n2,-1.0\n4,-0.5\n")
+    copy = downloads / "model.pt"
+    copy.write_bytes((tmp_path / "run" / "checkpoints" / "final.pt").read_bytes())
+    before = {path: path.read_bytes() for path in (tmp_path / "other_run").rglob("*") if path.is_file()}
+    with pytest.raises(SystemExit) as stop:
+        module.main(["--resume", str(copy), "--total-steps", str(4 * per_iteration)])
+    assert stop.value.code == (f"{module.__name__}.py: error: {copy} is not in a run's checkpoints/ folder, so "
+                               "there is no run directory to continue; pass --out DIR for the resumed run")
+    assert {path: path.read_bytes() for path in (tmp_path / "other_run").rglob("*") if path.is_file()} == before
+    # nor may --out name that grandparent, which holds a run
+    with pytest.raises(SystemExit) as stop:
+        module.main(["--resume", str(copy), "--out", str(tmp_path / "other_run")])
+    assert "already holds a run" in stop.value.code
+
+    module.main(["--resume", str(copy), "--total-steps", str(4 * per_iteration), "--out", str(tmp_path / "resumed")])
+    assert env_steps_column(tmp_path / "resumed" / "metrics.csv")[-1] == 4 * per_iteration
+    assert {path: path.read_bytes() for path in (tmp_path / "other_run").rglob("*") if path.is_file()} == before
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration,flag", [
+    pytest.param(*SCRIPTS[0].values, "--actor-init-scale", id="fast_td3"),
+    pytest.param(*SCRIPTS[1].values, "--actor-init-scale", id="fast_sac"),
+    pytest.param(*SCRIPTS[2].values, "--init-noise-std", id="ppo"),
+])
+def test_an_initialisation_flag_cannot_change_on_resume(tmp_path, module, tiny, per_iteration, flag):
+    """It only sets a new run's first weights; a resumed run's come from its checkpoint, so a new
+    value used to be ignored without a word."""
+    out = tmp_path / "run"
+    module.main(["--env", "Pendulum-v1", "--total-steps", str(2 * per_iteration), "--out", str(out), *tiny])
+    with pytest.raises(SystemExit) as stop:
+        module.main(["--resume", str(out / "checkpoints" / "final.pt"), flag, "0.37"])
+    prefix = f"{module.__name__}.py: error: {flag} cannot change on resume (the checkpoint has "
+    assert stop.value.code.startswith(prefix) and stop.value.code.endswith("); start a new run instead")
+
+
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS[1:])
 def test_sac_and_ppo_keep_num_envs_on_resume(tmp_path, module, tiny, per_iteration):
     """Their counters count iterations, and num_envs turns them into env steps (fast_td3.py counts env

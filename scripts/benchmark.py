@@ -356,6 +356,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if options.out is not None and not options.out.absolute().parent.is_dir():
         parser.error(f"--out {options.out}: {options.out.absolute().parent} is not a directory; create it or pass "
                      "another --out")
+    if options.out is not None and options.out.is_dir():  # found out only after the timing, which takes minutes
+        parser.error(f"--out {options.out} is a directory; pass a file name, for example {options.out / 'bench.json'}")
     # every size's flags are checked before the first is timed (minutes each on a GPU)
     try:
         configs = [fast_td3.parse_args(["--env", options.env, "--num-envs", str(n), *overrides])[0]

@@ -44,7 +44,7 @@ def reference_curves(path: Path, task: str) -> dict[str, dict[str, list[float]]]
     if not isinstance(data, dict):
         fail(f"--reference {path} is not a {{task: curves}} file; pass one of the report's paper_curves/*.json")
     if task not in data:
-        fail(f"{path} has no task {task!r}; it has {', '.join(sorted(data))}")
+        fail(f"{path} has no task {task!r}; it has {', '.join(sorted(data))}: pass --task with one of them")
     entry = data[task]
     curves = {"FastTD3": entry} if isinstance(entry, dict) and "return" in entry else entry
     if not (isinstance(curves, dict) and all(isinstance(curve, dict) and {"time", "env_step", "return"} <= set(curve)
@@ -127,6 +127,8 @@ def main(argv: list[str] | None = None) -> dict[str, list[float]]:
         folder = args.out.absolute().parent
         if not folder.is_dir():
             parser.error(f"--out {args.out}: {folder} is not a directory; create it or pass another --out")
+        if args.out.is_dir():
+            parser.error(f"--out {args.out} is a directory; pass a file name, for example {args.out / 'curves.png'}")
 
     _, key, label = AXES[args.x]
     curves = {f"report: {name}": curve for name, curve in reference_curves(args.reference, args.task).items()}

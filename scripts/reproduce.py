@@ -2,17 +2,19 @@
 next to the FastTD3 report's curves.
 
     python scripts/reproduce.py --env T1JoystickFlat --budget-s 1200 --out runs/t1_repro \\
-        --scripts fast_td3 ppo_baseline --reference paper_curves/playground_result.json
+        --scripts fast_td3 ppo_baseline --reference ../shared/reference/paper_curves/playground_result.json
 
 Each script runs in ``OUT/<script>`` with ``--max-wall-time-s BUDGET`` (its ``wall_time_s`` clock:
 compiles count, evaluations do not), one after the other. Run the same command again after an
 interruption: a script whose furthest checkpoint is ``checkpoints/final.pt`` is done and skipped
-(continued, with a larger ``--budget-s``), one whose furthest is a ``step_*.pt`` resumes from it,
-one that never wrote a checkpoint is moved aside and starts again, the rest start. SIGTERM or Ctrl-C is
-passed on to the running script, which writes a checkpoint and stops; so is the script's exit
-status. Flags after ``--`` go to every script that starts (they must be flags all of them know, for example
-``--seed 2``). With ``--reference``, writes ``OUT/curves.png`` and prints every curve read off at
-the ``--at`` times (see scripts/plot_curves.py).
+(continued with a larger ``--budget-s``, or, where it reached its ``--total-steps`` first, with a
+larger ``-- --total-steps``), one whose furthest is a ``step_*.pt`` resumes from it, one that
+never wrote a checkpoint is moved aside and starts again, the rest start. OUT's runs must be of
+``--env``. SIGTERM or Ctrl-C is passed on to the running script, which writes a checkpoint and
+stops; so is the script's exit status. Flags after ``--`` go to every script, when it starts and
+when it resumes (they must be flags all of them know, for example ``--seed 2``; a resumed script
+refuses those it cannot change). With ``--reference``, writes ``OUT/curves.png`` and prints every
+curve read off at the ``--at`` times (see scripts/plot_curves.py).
 """
 
 from __future__ import annotations
@@ -31,40 +33,60 @@ SCRIPTS = ("fast_td3", "fast_sac", "ppo_baseline")
 LABELS = {"fast_td3": "FastTD3", "fast_sac": "FastSAC", "ppo_baseline": "PPO"}
 
 
-def command_for(script: str, run_dir: Path, env: str, budget_s: float, extra: list[str]) -> list[str] | None:
-    """The command that continues ``script``'s run in ``run_dir`` up to ``budget_s``; None when it
-    is finished (its furthest checkpoint is a final.pt written under this budget or a larger one)."""
+def command_for(script: str, run_dir: Path, env: str, budget_s: float, extra: list[str]) -> list[str] | str:
+    """The command that continues ``script``'s run of ``env`` (a canonical name) in ``run_dir`` up to
+    ``budget_s``, with the ``extra`` flags; or, where there is nothing left to do, a line saying so:
+    its furthest checkpoint is a final.pt written under this budget or a larger one, or one that
+    reached its --total-steps before its budget while ``extra`` raises no --total-steps."""
     checkpoints = run_dir / "checkpoints"
     base = [sys.executable, str(REPO / f"{script}.py")]
     final = checkpoints / "final.pt"
     partial = sorted(checkpoints.glob("step_*.pt"), key=lambda p: int(p.stem.removeprefix("step_")))
-    if final.exists():
-        final_iteration, final_budget = iteration_and_budget(final, run_dir, script)
-        # A finished run continued under a larger budget and stopped again leaves a step_*.pt past
-        # its final.pt: it goes on from there. (Iterations, not file times: a copy reorders those.)
-        if not (partial and iteration_and_budget(partial[-1], run_dir, script)[0] > final_iteration):
-            if budget_s > final_budget:  # a larger budget continues the finished run
-                return [*base, "--resume", str(final), "--max-wall-time-s", str(budget_s)]
-            return None
-    if partial:
-        return [*base, "--resume", str(partial[-1]), "--max-wall-time-s", str(budget_s)]
-    return [*base, "--env", env, "--out", str(run_dir), "--max-wall-time-s", str(budget_s), *extra]
+    if not final.exists() and not partial:
+        return [*base, "--env", env, "--out", str(run_dir), "--max-wall-time-s", str(budget_s), *extra]
+    furthest = final if final.exists() else partial[-1]
+    saved = saved_state(furthest, run_dir, script)
+    # A finished run continued under a larger budget and stopped again leaves a step_*.pt past
+    # its final.pt: it goes on from there. (Iterations, not file times: a copy reorders those.)
+    if furthest == final and partial:
+        later = saved_state(partial[-1], run_dir, script)
+        if later["iteration"] > saved["iteration"]:
+            furthest, saved = partial[-1], later
+    if saved["env"] != env:
+        raise SystemExit(f"reproduce: {run_dir} holds a run of {saved['env']}, not {env}; pass another --out, "
+                         f"or --env {saved['env']} to continue it")
+    resume = [*base, "--resume", str(furthest), "--max-wall-time-s", str(budget_s), *extra]
+    if furthest != final:
+        return resume
+    if saved["wall_time_s"] < saved["budget"]:  # it stopped at its --total-steps, not at its budget
+        flags = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+        flags.add_argument("--total-steps", type=int, default=None)
+        total_steps = flags.parse_known_args(extra)[0].total_steps
+        if total_steps is not None and total_steps > saved["total_steps"]:
+            return resume
+        return (f"is done ({final}): it reached its --total-steps {saved['total_steps']} before its budget; "
+                "pass -- --total-steps N for more")
+    if budget_s > saved["budget"]:  # a larger budget continues the finished run
+        return resume
+    return f"is done ({final})"
 
 
-def iteration_and_budget(checkpoint: Path, run_dir: Path, script: str) -> tuple[int, float]:
-    """The iteration a checkpoint was written at and the --max-wall-time-s it ran under (inf where
-    it had none: it ran to --total-steps), read from the checkpoint itself: config.yaml is
-    rewritten as soon as a run starts, so after a continuation that died early it names a budget
-    that was never reached."""
+def saved_state(checkpoint: Path, run_dir: Path, script: str) -> dict:
+    """What ``command_for`` reads from a checkpoint: its ``iteration`` and ``wall_time_s``, and the
+    run's ``env``, ``total_steps`` and ``budget`` (its --max-wall-time-s; inf where it had none).
+    Read from the checkpoint itself: config.yaml is rewritten as soon as a run starts, so after a
+    continuation that died early it names a budget that was never reached."""
     import torch
 
     try:
-        saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
-        iteration, budget = int(saved["counters"]["iteration"]), saved["config"]["max_wall_time_s"]
+        loaded = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        counters, config = loaded["counters"], loaded["config"]
+        return {"iteration": int(counters["iteration"]), "wall_time_s": float(counters["wall_time_s"]),
+                "env": config["env"], "total_steps": int(config["total_steps"]),
+                "budget": float(config["max_wall_time_s"] or math.inf)}
     except Exception as error:  # unreadable, truncated, or not one of the scripts' checkpoints
         raise SystemExit(f"reproduce: cannot read {checkpoint} ({type(error).__name__}: {error}); "
                          f"move {run_dir} aside to start {script} again") from None
-    return iteration, float(budget) if budget else math.inf
 
 
 def run(command: list[str]) -> int:
@@ -123,14 +145,18 @@ def main(argv: list[str] | None = None) -> int:
     # Everything that can be refused is refused before the first script trains, not after the budget.
     from envs import EnvError, resolve_env
 
+    try:
+        env = resolve_env(args.env)[0]
+    except EnvError as error:
+        parser.error(str(error))
+    task = args.task or env
     plot_curves = None
     if args.reference is not None:
         plot_curves = load_script("plot_curves")
         try:
-            task = args.task or resolve_env(args.env)[0]
-        except EnvError as error:
-            parser.error(str(error))
-        plot_curves.reference_curves(args.reference, task)  # stops with its message; pass --task to match
+            plot_curves.reference_curves(args.reference, task)
+        except SystemExit as stop:  # its message, under this script's name
+            parser.error(str(stop.code).removeprefix("plot_curves.py: error: "))
         if importlib.util.find_spec("matplotlib") is None:
             parser.error("--reference needs matplotlib for the plot: pip install -e '.[plots]'")
     commands = {}
@@ -141,20 +167,23 @@ def main(argv: list[str] | None = None) -> int:
             aside = run_dir.with_name(f"{script}.abandoned-{time.strftime('%Y%m%d-%H%M%S')}")
             run_dir.rename(aside)
             print(f"reproduce: {script} has no checkpoint to resume from; moved it to {aside}, starting again")
-        commands[script] = command = command_for(script, run_dir, args.env, args.budget_s, extra)
-        if command is not None and "--env" in command:  # a fresh start: its flags are parsed here first
-            module = load_script(script)
-            try:
-                module.parse_args(command[2:])
-            except (module.ConfigError, EnvError) as error:
-                print(f"reproduce: {script}.py: error: {error}", file=sys.stderr)
-                return 2
-            except SystemExit as stop:  # an unknown or malformed flag, reported by the script's parser
-                return stop.code if isinstance(stop.code, int) else 2
+        commands[script] = command = command_for(script, run_dir, env, args.budget_s, extra)
+        # Its flags are parsed here first, the extra ones too on resume, and for a finished run as well
+        # (a misspelt --total-steps would leave it finished without a word).
+        flags = command[2:] if isinstance(command, list) else [
+            "--resume", str(run_dir / "checkpoints" / "final.pt"), *extra]
+        module = load_script(script)
+        try:
+            module.parse_args(flags)
+        except (module.ConfigError, EnvError) as error:
+            print(f"reproduce: {script}.py: error: {error}", file=sys.stderr)
+            return 2
+        except SystemExit as stop:  # an unknown or malformed flag, reported by the script's parser
+            return stop.code if isinstance(stop.code, int) else 2
 
     for script, command in commands.items():
-        if command is None:
-            print(f"reproduce: {script} is done ({args.out / script / 'checkpoints' / 'final.pt'})")
+        if isinstance(command, str):
+            print(f"reproduce: {script} {command}")
             continue
         print(f"reproduce: {' '.join(command[1:])}", flush=True)
         status = run(command)

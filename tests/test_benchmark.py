@@ -97,6 +97,12 @@ def test_bad_sizes_stop_before_timing_and_a_failing_size_keeps_the_ones_before(t
         benchmark.main([*argv[:sizes + 1], "0", *argv[sizes + 1:]])  # --num-envs 2 0
     assert "benchmark.py: error: --num-envs must be positive, got 0" in capsys.readouterr().err
     assert not out.exists()
+    folder = tmp_path / "results"  # written to only once every size is timed: it used to fail there
+    folder.mkdir()
+    with pytest.raises(SystemExit):
+        benchmark.main([*argv[:argv.index("--out") + 1], str(folder), *argv[argv.index("--out") + 2:]])
+    assert (f"benchmark.py: error: --out {folder} is a directory; pass a file name, for example "
+            f"{folder / 'bench.json'}") in capsys.readouterr().err
 
     real = benchmark.benchmark
 

@@ -99,10 +99,13 @@ def test_a_row_cut_short_is_skipped_and_unreadable_files_are_named(files, tmp_pa
 
 def test_repeated_labels_and_an_unwritable_image_are_refused_before_reading(files, tmp_path, capsys):
     reference, metrics = files
+    (tmp_path / "plots.png").mkdir()  # a folder named like an image: savefig failed on it after all the reading
     for argv, message in (
         (["--run", f"a={metrics}", "--run", f"a={metrics}"], "--run labels must differ"),
         (["--out", str(tmp_path / "plot.pngg")], "the file name must end in one of"),
         (["--out", str(tmp_path / "no" / "plot.png")], "is not a directory; create it or pass another --out"),
+        (["--out", str(tmp_path / "plots.png")], f"--out {tmp_path / 'plots.png'} is a directory; pass a file name, "
+                                                 f"for example {tmp_path / 'plots.png' / 'curves.png'}"),
     ):
         with pytest.raises(SystemExit):
             plot_curves.main(["--reference", str(tmp_path / "never_read.json"), "--task", "Task", *argv])

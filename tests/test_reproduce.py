@@ -50,34 +50,54 @@ def test_every_script_runs_to_the_budget_then_is_skipped_and_plotted(tmp_path, c
 def test_a_partial_run_resumes_from_its_newest_checkpoint(tmp_path):
     checkpoints = tmp_path / "fast_td3" / "checkpoints"
     checkpoints.mkdir(parents=True)
-    for steps in (9, 10, 2):
-        (checkpoints / f"step_{steps}.pt").touch()
-    command = reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, ["--seed", "2"])
-    assert command[1:] == [str(SCRIPT.parents[1] / "fast_td3.py"), "--resume", str(checkpoints / "step_10.pt"),
-                           "--max-wall-time-s", "60"]
     final = checkpoints / "final.pt"
 
-    def write(path, iteration, budget):  # the parts of a checkpoint reproduce reads
-        torch.save({"counters": {"iteration": iteration}, "config": {"max_wall_time_s": budget}}, path)
+    def write(path, iteration, budget, wall_time_s=None, env="Pendulum-v1", total_steps=10_000):
+        """The parts of a checkpoint reproduce reads; by default one stopped by its budget."""
+        wall_time_s = budget if wall_time_s is None else wall_time_s
+        torch.save({"counters": {"iteration": iteration, "wall_time_s": wall_time_s},
+                    "config": {"max_wall_time_s": budget, "env": env, "total_steps": total_steps}}, path)
+
+    for steps in (9, 10, 2):
+        write(checkpoints / f"step_{steps}.pt", steps, 60.0, wall_time_s=steps)
+    command = reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, ["--seed", "2"])
+    assert command[1:] == [str(SCRIPT.parents[1] / "fast_td3.py"), "--resume", str(checkpoints / "step_10.pt"),
+                           "--max-wall-time-s", "60", "--seed", "2"]  # the flags after -- go on resume too
 
     write(final, 12, 60.0)
-    for steps in (9, 10, 2):
-        write(checkpoints / f"step_{steps}.pt", steps, 60.0)
     # config.yaml names the budget of the latest start, which may have died before any checkpoint
     (tmp_path / "fast_td3" / "config.yaml").write_text("max_wall_time_s: 90\n")
-    assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, []) is None
+    assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, []) == f"is done ({final})"
     assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 90, [])[2:] == [
         "--resume", str(final), "--max-wall-time-s", "90"]  # a larger budget continues it
     os.utime(final, (1, 1))  # older than the step checkpoints, as a copy in name order leaves it
-    assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, []) is None
+    assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, []) == f"is done ({final})"
     # ... and when that continuation is stopped, its step checkpoint is past final.pt
     later = checkpoints / "step_20.pt"
-    write(later, 20, 90.0)
+    write(later, 20, 90.0, wall_time_s=70.0)
     assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 90, [])[2:] == [
         "--resume", str(later), "--max-wall-time-s", "90"]
     later.unlink()
-    write(final, 12, 0.0)  # no budget: it ran to --total-steps
-    assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 1e9, []) is None
+
+    # A run that reached its --total-steps before its budget (or had none) is done under any budget,
+    # unless the flags raise its --total-steps: a larger budget alone would train it 0 steps.
+    for budget in (0.0, 60.0):
+        write(final, 12, budget, wall_time_s=41.5)
+        done = (f"is done ({final}): it reached its --total-steps 10000 before its budget; pass -- --total-steps N "
+                "for more")
+        assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 1e9, []) == done
+        assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 1e9,
+                                     ["--total-steps", "10000"]) == done
+        assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60,
+                                     ["--seed", "2", "--total-steps", "20000"])[2:] == [
+            "--resume", str(final), "--max-wall-time-s", "60", "--seed", "2", "--total-steps", "20000"]
+
+    # OUT holding another task's run is refused, whatever state it is in
+    write(final, 12, 60.0, env="HalfCheetah-v5")
+    with pytest.raises(SystemExit, match=rf"^reproduce: {re.escape(str(tmp_path / 'fast_td3'))} holds a run of "
+                       r"HalfCheetah-v5, not Pendulum-v1; pass another --out, or --env HalfCheetah-v5 to continue it$"):
+        reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, [])
+
     final.write_bytes(b"torn")
     with pytest.raises(SystemExit, match=rf"^reproduce: cannot read {re.escape(str(final))} "
                        rf"\(.*\); move {re.escape(str(tmp_path / 'fast_td3'))} aside to start fast_td3 again$"):
@@ -133,6 +153,28 @@ def test_bad_flags_and_a_task_missing_from_the_reference_stop_before_any_trainin
     assert "reproduce: fast_td3.py: error: --v-min (5.0) must be below --v-max (1.0)" in capsys.readouterr().err
     reference = tmp_path / "ref.json"
     reference.write_text(json.dumps({"h1hand_walk": {"time": [0], "env_step": [0], "return": [0.0]}}))
-    with pytest.raises(SystemExit, match=r"has no task 'Pendulum-v1'; it has h1hand_walk"):
+    with pytest.raises(SystemExit):  # under reproduce's name, with the flag that fixes it
         reproduce.main([*base, "--reference", str(reference), "--", *COMMON])
+    assert (f"reproduce.py: error: {reference} has no task 'Pendulum-v1'; it has h1hand_walk: pass --task with one "
+            "of them") in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_resumed_run_gets_the_flags_too_and_must_be_of_the_env(tmp_path, capsys):
+    """Once OUT held a run, a new --env and the flags after -- were ignored without a word."""
+    out = tmp_path / "repro"
+    base = ["--budget-s", "60", "--out", str(out), "--scripts", "fast_td3"]
+    assert reproduce.main(["--env", "Pendulum-v1", *base, "--", *COMMON, "--total-steps", "8"]) == 0
+    assert "is done" not in capsys.readouterr().out
+    assert reproduce.main(["--env", "Pendulum-v1", *base, "--", *COMMON, "--total-steps", "8"]) == 0
+    final = out / "fast_td3" / "checkpoints" / "final.pt"
+    assert (f"reproduce: fast_td3 is done ({final}): it reached its --total-steps 8 before its budget; pass -- "
+            "--total-steps N for more") in capsys.readouterr().out
+    assert reproduce.main(["--env", "Pendulum-v1", *base, "--", *COMMON, "--total-steps", "8", "--bogus", "3"]) == 2
+    assert "Unrecognized options: --bogus" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop:
+        reproduce.main(["--env", "HalfCheetah-v5", *base, "--", *COMMON])
+    assert stop.value.code == (f"reproduce: {out / 'fast_td3'} holds a run of Pendulum-v1, not HalfCheetah-v5; pass "
+                               "another --out, or --env Pendulum-v1 to continue it")
+    assert reproduce.main(["--env", "Pendulum-v1", *base, "--", *COMMON, "--total-steps", "12"]) == 0
+    assert torch.load(final, weights_only=False)["counters"]["env_steps"] == 12

@@ -91,7 +91,8 @@ class Args:
     """training device; auto picks cuda when available"""
     out: str | None = None
     """run directory (config.yaml, metrics.csv, TensorBoard events, checkpoints/); default
-    runs/<env>__fast_sac__<seed>__<time>, or the resumed run's own directory"""
+    runs/<env>__fast_sac__<seed>__<time>, or the resumed run's own directory (needed for a checkpoint
+    kept outside one)"""
     resume: str | None = None
     """checkpoint to continue from; its config is the base and flags given here override it"""
     log_interval: int
@@ -355,13 +356,15 @@ def validate(args: Args) -> None:
     if args.wandb_project and importlib.util.find_spec("wandb") is None:
         raise ConfigError("--wandb-project needs wandb, which is not installed: pip install -e '.[wandb]'")
     check_env_options(args.env, num_envs=args.num_envs, **env_options_of(args))
-    # A resumed run continues in its checkpoint's run directory (<run>/checkpoints/<file>.pt), unless
-    # --out names another; a checkpoint kept anywhere else has no run directory of its own, and its
-    # grandparent folder may be another run's.
-    in_run_dir = bool(args.resume) and Path(args.resume).resolve().parent.name == "checkpoints"
+    # A resumed run continues in its checkpoint's run directory (<run>/checkpoints/<file>.pt beside
+    # <run>/config.yaml, which every run writes as it starts), unless --out names another; a
+    # checkpoint kept anywhere else has no run directory of its own, and its grandparent folder may
+    # be another run's or none.
+    in_run_dir = bool(args.resume) and Path(os.path.abspath(args.resume)).parent.name == "checkpoints" and (
+        run_dir_of(args.resume) / "config.yaml").is_file()
     if args.resume and not in_run_dir and not args.out:
-        raise ConfigError(f"{args.resume} is not in a run's checkpoints/ folder, so there is no run directory "
-                          "to continue; pass --out DIR for the resumed run")
+        raise ConfigError(f"{args.resume} is not in a run directory's checkpoints/ folder (beside its config.yaml), "
+                          "so there is no run to continue; pass --out DIR for the resumed run")
     if args.out:  # a resume may continue its own run directory, never write into another run's
         existing = Path(args.out)
         nearest = next(p for p in (existing.absolute(), *existing.absolute().parents) if p.exists())
@@ -383,8 +386,10 @@ FIXED_ON_RESUME = ("env", "num_envs", "actor_hidden_dims", "critic_hidden_dims",
 
 
 def run_dir_of(checkpoint_path: str | Path) -> Path:
-    """The run directory a checkpoint belongs to: checkpoints are written to <run>/checkpoints/."""
-    return Path(checkpoint_path).resolve().parent.parent
+    """The run directory a checkpoint belongs to: checkpoints are written to <run>/checkpoints/. Read
+    from the path as given, so that a checkpoints/ folder (or file) linked from elsewhere still
+    belongs to the run that links it."""
+    return Path(os.path.abspath(checkpoint_path)).parent.parent.resolve()
 
 
 def load_checkpoint(path: str | Path) -> dict:
@@ -622,7 +627,9 @@ def project_distribution(
 
 def free_memory(device: torch.device) -> int | None:
     """Bytes free on ``device``: the CUDA allocator's, or the host's available memory (Linux's
-    MemAvailable, which a CPU allocation this large would otherwise overcommit); None where unknown."""
+    MemAvailable; a container's or cluster job's own memory limit may be lower); None where unknown.
+    A CPU allocation larger than this fails with the allocator's traceback, or is overcommitted and
+    killed later."""
     if device.type == "cuda":
         return torch.cuda.mem_get_info(device)[0]
     if device.type == "cpu":

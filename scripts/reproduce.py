@@ -20,6 +20,7 @@ curve read off at the ``--at`` times (see scripts/plot_curves.py).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
 import math
 import signal
@@ -60,15 +61,16 @@ def command_for(script: str, run_dir: Path, env: str, budget_s: float, extra: li
         return resume
     if saved["wall_time_s"] < saved["budget"]:  # it stopped at its --total-steps, not at its budget
         flags = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-        flags.add_argument("--total-steps", type=int, default=None)
+        flags.add_argument("--total-steps", default=None)  # a malformed value is the script's parser's to refuse
         total_steps = flags.parse_known_args(extra)[0].total_steps
-        if total_steps is not None and total_steps > saved["total_steps"]:
-            return resume
+        with contextlib.suppress(TypeError, ValueError):
+            if int(total_steps) > saved["total_steps"]:
+                return resume
         return (f"is done ({final}): it reached its --total-steps {saved['total_steps']} before its budget; "
                 "pass -- --total-steps N for more")
     if budget_s > saved["budget"]:  # a larger budget continues the finished run
         return resume
-    return f"is done ({final})"
+    return f"is done ({final}): it spent its budget of {saved['budget']:g} s; pass a larger --budget-s for more"
 
 
 def saved_state(checkpoint: Path, run_dir: Path, script: str) -> dict:
@@ -159,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(str(stop.code).removeprefix("plot_curves.py: error: "))
         if importlib.util.find_spec("matplotlib") is None:
             parser.error("--reference needs matplotlib for the plot: pip install -e '.[plots]'")
+        if (args.out / "curves.png").is_dir():
+            parser.error(f"{args.out / 'curves.png'} is a directory, where the plot goes; move it aside")
     commands = {}
     for script in args.scripts:
         run_dir = args.out / script

@@ -296,9 +296,8 @@ def test_run_writes_metrics_and_checkpoint_then_resumes(tmp_path):
 
     # a checkpoint written before a field existed resumes with hparams.yaml's value for its env
     del final["config"]["batch_size"]
-    (tmp_path / "older" / "checkpoints").mkdir(parents=True)
-    torch.save(final, tmp_path / "older" / "checkpoints" / "older.pt")
-    args, _ = fast_sac.parse_args(["--resume", str(tmp_path / "older" / "checkpoints" / "older.pt")])
+    torch.save(final, out / "checkpoints" / "older.pt")
+    args, _ = fast_sac.parse_args(["--resume", str(out / "checkpoints" / "older.pt")])
     assert args.batch_size == 256 and args.learning_starts == 60  # hparams.yaml for Pendulum-v1; the checkpoint
 
 

@@ -289,9 +289,8 @@ def test_run_writes_metrics_and_checkpoint_then_resumes(tmp_path, monkeypatch):
 
     # a checkpoint written before a field existed resumes with hparams.yaml's value for its env
     del final["config"]["num_epochs"]
-    (tmp_path / "older" / "checkpoints").mkdir(parents=True)
-    torch.save(final, tmp_path / "older" / "checkpoints" / "older.pt")
-    args, _ = ppo_baseline.parse_args(["--resume", str(tmp_path / "older" / "checkpoints" / "older.pt")])
+    torch.save(final, out / "checkpoints" / "older.pt")
+    args, _ = ppo_baseline.parse_args(["--resume", str(out / "checkpoints" / "older.pt")])
     assert args.num_epochs == 10 and args.num_minibatches == 2  # hparams.yaml for Pendulum-v1; the checkpoint
 
 

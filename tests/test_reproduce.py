@@ -65,13 +65,14 @@ def test_a_partial_run_resumes_from_its_newest_checkpoint(tmp_path):
                            "--max-wall-time-s", "60", "--seed", "2"]  # the flags after -- go on resume too
 
     write(final, 12, 60.0)
+    spent = f"is done ({final}): it spent its budget of 60 s; pass a larger --budget-s for more"
     # config.yaml names the budget of the latest start, which may have died before any checkpoint
     (tmp_path / "fast_td3" / "config.yaml").write_text("max_wall_time_s: 90\n")
-    assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, []) == f"is done ({final})"
+    assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, []) == spent
     assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 90, [])[2:] == [
         "--resume", str(final), "--max-wall-time-s", "90"]  # a larger budget continues it
     os.utime(final, (1, 1))  # older than the step checkpoints, as a copy in name order leaves it
-    assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, []) == f"is done ({final})"
+    assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60, []) == spent
     # ... and when that continuation is stopped, its step checkpoint is past final.pt
     later = checkpoints / "step_20.pt"
     write(later, 20, 90.0, wall_time_s=70.0)
@@ -86,8 +87,9 @@ def test_a_partial_run_resumes_from_its_newest_checkpoint(tmp_path):
         done = (f"is done ({final}): it reached its --total-steps 10000 before its budget; pass -- --total-steps N "
                 "for more")
         assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 1e9, []) == done
-        assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 1e9,
-                                     ["--total-steps", "10000"]) == done
+        for total_steps in ("10000", "1e5"):  # not more; not a number (refused by the script's own parser)
+            assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 1e9,
+                                         ["--total-steps", total_steps]) == done
         assert reproduce.command_for("fast_td3", tmp_path / "fast_td3", "Pendulum-v1", 60,
                                      ["--seed", "2", "--total-steps", "20000"])[2:] == [
             "--resume", str(final), "--max-wall-time-s", "60", "--seed", "2", "--total-steps", "20000"]
@@ -158,6 +160,12 @@ def test_bad_flags_and_a_task_missing_from_the_reference_stop_before_any_trainin
     assert (f"reproduce.py: error: {reference} has no task 'Pendulum-v1'; it has h1hand_walk: pass --task with one "
             "of them") in capsys.readouterr().err
     assert not out.exists()
+    (out / "curves.png").mkdir(parents=True)  # found out only by the plot, after the whole budget
+    with pytest.raises(SystemExit):
+        reproduce.main([*base, "--reference", str(reference), "--task", "h1hand_walk", "--", *COMMON])
+    assert (f"reproduce.py: error: {out / 'curves.png'} is a directory, where the plot goes; move it aside"
+            in capsys.readouterr().err)
+    assert sorted(path.name for path in out.iterdir()) == ["curves.png"]
 
 
 def test_a_resumed_run_gets_the_flags_too_and_must_be_of_the_env(tmp_path, capsys):
@@ -172,6 +180,8 @@ def test_a_resumed_run_gets_the_flags_too_and_must_be_of_the_env(tmp_path, capsy
             "--total-steps N for more") in capsys.readouterr().out
     assert reproduce.main(["--env", "Pendulum-v1", *base, "--", *COMMON, "--total-steps", "8", "--bogus", "3"]) == 2
     assert "Unrecognized options: --bogus" in capsys.readouterr().err
+    assert reproduce.main(["--env", "Pendulum-v1", *base, "--", *COMMON, "--total-steps", "1e4"]) == 2
+    assert "reproduce.py [--total-steps" not in capsys.readouterr().err  # the script's parser answers, not a stand-in
     with pytest.raises(SystemExit) as stop:
         reproduce.main(["--env", "HalfCheetah-v5", *base, "--", *COMMON])
     assert stop.value.code == (f"reproduce: {out / 'fast_td3'} holds a run of Pendulum-v1, not HalfCheetah-v5; pass "

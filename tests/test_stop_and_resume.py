@@ -321,8 +321,18 @@ def test_a_checkpoint_kept_outside_a_run_directory_needs_an_out(tmp_path, capsys
     before = {path: path.read_bytes() for path in (tmp_path / "other_run").rglob("*") if path.is_file()}
     with pytest.raises(SystemExit) as stop:
         module.main(["--resume", str(copy), "--total-steps", str(4 * per_iteration)])
-    assert stop.value.code == (f"{module.__name__}.py: error: {copy} is not in a run's checkpoints/ folder, so "
-                               "there is no run directory to continue; pass --out DIR for the resumed run")
+    refusal = (f"{module.__name__}.py: error: {copy} is not in a run directory's checkpoints/ folder (beside its "
+               "config.yaml), so there is no run to continue; pass --out DIR for the resumed run")
+    assert stop.value.code == refusal
+    # a folder merely named checkpoints/ is no run's either
+    (tmp_path / "other_run" / "checkpoints").mkdir()
+    named = tmp_path / "other_run" / "checkpoints" / "model.pt"
+    named.write_bytes(copy.read_bytes())
+    with pytest.raises(SystemExit) as stop:
+        module.main(["--resume", str(named), "--total-steps", str(4 * per_iteration)])
+    assert stop.value.code == refusal.replace(str(copy), str(named))
+    named.unlink()
+    (tmp_path / "other_run" / "checkpoints").rmdir()
     assert {path: path.read_bytes() for path in (tmp_path / "other_run").rglob("*") if path.is_file()} == before
     # nor may --out name that grandparent, which holds a run
     with pytest.raises(SystemExit) as stop:
@@ -332,6 +342,19 @@ def test_a_checkpoint_kept_outside_a_run_directory_needs_an_out(tmp_path, capsys
     module.main(["--resume", str(copy), "--total-steps", str(4 * per_iteration), "--out", str(tmp_path / "resumed")])
     assert env_steps_column(tmp_path / "resumed" / "metrics.csv")[-1] == 4 * per_iteration
     assert {path: path.read_bytes() for path in (tmp_path / "other_run").rglob("*") if path.is_file()} == before
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_a_run_whose_checkpoints_folder_is_a_link_resumes_in_place(tmp_path, module, tiny, per_iteration):
+    """Checkpoints moved to a scratch disk and linked back still belong to the run that links them."""
+    out = tmp_path / "run"
+    module.main(["--env", "Pendulum-v1", "--total-steps", str(2 * per_iteration), "--out", str(out),
+                 "--log-interval", "2", "--eval-interval", "0", *tiny])
+    (out / "checkpoints").rename(tmp_path / "scratch")
+    (out / "checkpoints").symlink_to(tmp_path / "scratch", target_is_directory=True)
+    module.main(["--resume", str(out / "checkpoints" / "final.pt"), "--total-steps", str(4 * per_iteration)])
+    assert env_steps_column(out / "metrics.csv") == [2 * per_iteration, 4 * per_iteration]
+    assert not (tmp_path / "metrics.csv").exists()  # nothing beside the scratch folder
 
 
 @pytest.mark.parametrize("module,tiny,per_iteration,flag", [

@@ -105,7 +105,9 @@ def test_a_replay_buffer_too_big_for_host_memory_stops_with_the_fix(module):
     with open("/proc/meminfo") as f:  # read here independently of the scripts' helper
         available = 1024 * int(next(line for line in f if line.startswith("MemAvailable:")).split()[1])
     per_transition = 4 * (2 * (3 + 3) + 1 + 1) + 2  # float32 obs, critic obs, next ones, action, reward; 2 flags
-    capacity = 2 * available // (2 * per_transition)  # twice what the host has, for 2 envs
+    # a thousand times what the host has, for 2 envs: each tensor alone is more than the kernel would
+    # overcommit, so without the check torch fails at once (at twice, the zeroing is killed by the OOM killer)
+    capacity = 1000 * available // (2 * per_transition)
     with pytest.raises(module.ConfigError) as error:
         module.ReplayBuffer(2, capacity, num_obs=3, num_critic_obs=3, num_actions=1, device="cpu")
     pattern = (rf"the replay buffer \(2 envs x {capacity} steps\) needs {2 * capacity * per_transition / 2**30:.1f} "
@@ -113,7 +115,7 @@ def test_a_replay_buffer_too_big_for_host_memory_stops_with_the_fix(module):
     match = re.fullmatch(pattern, str(error.value))
     assert match, str(error.value)
     assert float(match[1]) == pytest.approx(available / 2**30, rel=0.25)
-    assert int(match[2]) == pytest.approx(capacity / 2, rel=0.25)
+    assert int(match[2]) == pytest.approx(capacity / 1000, rel=0.25)
 
 
 def reference_n_step(rewards, dones, time_outs, start, n, gamma):

@@ -353,11 +353,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     options = parser.parse_args(argv)
     if options.repeats < 1:
         parser.error(f"--repeats must be at least 1, got {options.repeats}")
-    if options.out is not None and not options.out.absolute().parent.is_dir():
-        parser.error(f"--out {options.out}: {options.out.absolute().parent} is not a directory; create it or pass "
-                     "another --out")
-    if options.out is not None and options.out.is_dir():  # found out only after the timing, which takes minutes
-        parser.error(f"--out {options.out} is a directory; pass a file name, for example {options.out / 'bench.json'}")
+    if options.out is not None:  # written only after the timing, which takes minutes
+        if not options.out.absolute().parent.is_dir():
+            parser.error(f"--out {options.out}: {options.out.absolute().parent} is not a directory; create it or "
+                         "pass another --out")
+        if options.out.is_dir():
+            parser.error(f"--out {options.out} is a directory; pass a file name, for example "
+                         f"{options.out / 'bench.json'}")
     # every size's flags are checked before the first is timed (minutes each on a GPU)
     try:
         configs = [fast_td3.parse_args(["--env", options.env, "--num-envs", str(n), *overrides])[0]

@@ -17,8 +17,9 @@ Differences from plain SAC (Haarnoja et al., 2018; CleanRL's sac_continuous_acti
 - Asymmetric actor-critic: the critic sees the env's privileged observations when it has any.
 - A small initial temperature (``init_alpha`` 0.001, as in the FastTD3 release's FastSAC) and
   log-std bounded to [-5, 0] (plain SAC implementations use [-5, 2]); see ``Actor``.
-- Speed: bf16 autocast, torch.compile and CUDA graphs (all switchable), no host syncs in the loop
-  except at logging intervals.
+- Speed: bf16 autocast, torch.compile and CUDA graphs (all switchable). Acting, the buffer and the
+  updates never wait for the host; only metrics rows, evaluations and checkpoints do, and the envs
+  simulated on the CPU (gymnasium, HumanoidBench) at every step.
 
 Differences from fast_td3.py (otherwise the same file, section for section):
 - The actor is a tanh-squashed Gaussian with a state-dependent log-std; exploration is sampling
@@ -96,7 +97,7 @@ class Args:
     resume: str | None = None
     """checkpoint to continue from; its config is the base and flags given here override it"""
     log_interval: int
-    """iterations between metrics rows (the only host syncs of the loop)"""
+    """iterations between metrics rows (with evaluations and checkpoints, the loop's only host syncs)"""
     eval_interval: int
     """iterations between evaluations of the deterministic policy tanh(mean) (0: only at the end)"""
     save_interval: int
@@ -180,7 +181,8 @@ class Args:
     """highest return on the support (targets above are clamped)"""
     use_cdq: bool
     """clipped double Q: target from the critic with the smaller expected value, actor loss on the
-    smaller of the two expected values (off: the mean, in both)"""
+    smaller of the two expected values (off: each critic's target from its own target critic, and
+    the actor loss on the mean of the two)"""
     reward_normalization: bool
     """scale rewards by the running std of the discounted return"""
     obs_normalization: bool
@@ -600,9 +602,10 @@ def project_distribution(
 ) -> torch.Tensor:
     """C51 projection of r + bootstrap * discount * z onto the fixed support.
 
-    next_probs [batch, num_atoms]; rewards, bootstrap (0/1), discount [batch]. Each atom's mass is
-    split between the two support points around its target in proportion to closeness; targets
-    outside [v_min, v_max] are clamped onto the end points. Total mass is conserved exactly.
+    next_probs [batch, num_atoms], or [critics, batch, num_atoms] for one target per critic;
+    rewards, bootstrap (0/1), discount [batch]. Each atom's mass is split between the two support
+    points around its target in proportion to closeness; targets outside [v_min, v_max] are clamped
+    onto the end points. Total mass is conserved exactly.
     """
     num_atoms = next_probs.shape[-1]
     delta_z = (v_max - v_min) / (num_atoms - 1)
@@ -613,7 +616,7 @@ def project_distribution(
     # a support point then gives all its mass to one of the two (weight 1 and 0), none is lost.
     lower = position.floor().clamp(max=num_atoms - 2)
     upper_weight = position - lower
-    lower_index = lower.long()
+    lower_index = lower.long().expand(next_probs.shape)  # the same atoms' targets for every critic
     projected = torch.zeros_like(next_probs)
     projected.scatter_add_(-1, lower_index, next_probs * (1.0 - upper_weight))
     projected.scatter_add_(-1, lower_index + 1, next_probs * upper_weight)
@@ -875,8 +878,9 @@ class FastSAC(nn.Module):
                 next_values = (next_probs * self.target_critic.support).sum(-1)  # [2, batch]
                 first_is_lower = (next_values[0] < next_values[1]).unsqueeze(-1)
                 next_probs = torch.where(first_is_lower, next_probs[0], next_probs[1])
-            else:
-                next_probs = next_probs.mean(0)
+            # Without CDQ each critic learns from its own target critic's distribution, as the FastTD3
+            # report's code does for TD3 (its no-CDQ tasks, LeapCube*, were tuned that way):
+            # next_probs stays [2, batch, atoms], and the loss below pairs target i with critic i.
             # Soft target: the distribution of r + discount * bootstrap * (Z' - alpha * log_pi(a'|s')).
             # -alpha * log_pi is one number per sample, so it shifts every atom z of Z' alike:
             # r + d*b*(z - alpha*log_pi) = (r - d*b*alpha*log_pi) + d*b*z. Folding the shift into the

@@ -15,8 +15,9 @@ Differences from plain TD3 (Fujimoto et al., 2018; CleanRL's td3_continuous_acti
 - Like the FastTD3 report, no target actor by default (``use_target_actor``): the next action comes
   from the current actor plus smoothing noise. With tau=0.1 the target critics move quickly, and
   the report's tuned values were found without one.
-- Speed: bf16 autocast, torch.compile and CUDA graphs (all switchable), no host syncs in the loop
-  except at logging intervals.
+- Speed: bf16 autocast, torch.compile and CUDA graphs (all switchable). Acting, the buffer and the
+  updates never wait for the host; only metrics rows, evaluations and checkpoints do, and the envs
+  simulated on the CPU (gymnasium, HumanoidBench) at every step.
 
 Run ``python fast_td3.py --env T1JoystickRough`` (defaults from hparams.yaml; ``--help`` shows
 the values that will run for that env).
@@ -85,7 +86,7 @@ class Args:
     resume: str | None = None
     """checkpoint to continue from; its config is the base and flags given here override it"""
     log_interval: int
-    """iterations between metrics rows (the only host syncs of the loop)"""
+    """iterations between metrics rows (with evaluations and checkpoints, the loop's only host syncs)"""
     eval_interval: int
     """iterations between evaluations of the deterministic policy (0: only at the end)"""
     save_interval: int
@@ -166,7 +167,9 @@ class Args:
     v_max: float
     """highest return on the support (targets above are clamped)"""
     use_cdq: bool
-    """clipped double Q: target from the critic with the smaller expected value (off: the mean)"""
+    """clipped double Q: target from the critic with the smaller expected value, actor loss on the
+    smaller of the two expected values (off: each critic's target from its own target critic, and
+    the actor loss on the mean of the two)"""
     reward_normalization: bool
     """scale rewards by the running std of the discounted return"""
     obs_normalization: bool
@@ -178,7 +181,9 @@ class Args:
     std_max: float
     """upper end of the per-env exploration noise scale"""
     policy_noise: float
-    """std of the target policy smoothing noise"""
+    """std of the target policy smoothing noise. Under bf16 (--amp) actions with |a| in [0.25, 1) move
+    in steps of 2**-9 to 2**-8, so most noise below ~0.004 rounds away there; the report's code, whose
+    default 0.001 hparams.yaml keeps, does the same"""
     noise_clip: float
     """target policy smoothing noise is clipped to +-noise_clip"""
     use_target_actor: bool
@@ -525,9 +530,10 @@ def project_distribution(
 ) -> torch.Tensor:
     """C51 projection of r + bootstrap * discount * z onto the fixed support.
 
-    next_probs [batch, num_atoms]; rewards, bootstrap (0/1), discount [batch]. Each atom's mass is
-    split between the two support points around its target in proportion to closeness; targets
-    outside [v_min, v_max] are clamped onto the end points. Total mass is conserved exactly.
+    next_probs [batch, num_atoms], or [critics, batch, num_atoms] for one target per critic;
+    rewards, bootstrap (0/1), discount [batch]. Each atom's mass is split between the two support
+    points around its target in proportion to closeness; targets outside [v_min, v_max] are clamped
+    onto the end points. Total mass is conserved exactly.
     """
     num_atoms = next_probs.shape[-1]
     delta_z = (v_max - v_min) / (num_atoms - 1)
@@ -538,7 +544,7 @@ def project_distribution(
     # a support point then gives all its mass to one of the two (weight 1 and 0), none is lost.
     lower = position.floor().clamp(max=num_atoms - 2)
     upper_weight = position - lower
-    lower_index = lower.long()
+    lower_index = lower.long().expand(next_probs.shape)  # the same atoms' targets for every critic
     projected = torch.zeros_like(next_probs)
     projected.scatter_add_(-1, lower_index, next_probs * (1.0 - upper_weight))
     projected.scatter_add_(-1, lower_index + 1, next_probs * upper_weight)
@@ -792,8 +798,9 @@ class FastTD3(nn.Module):
                 next_values = (next_probs * self.target_critic.support).sum(-1)  # [2, batch]
                 first_is_lower = (next_values[0] < next_values[1]).unsqueeze(-1)
                 next_probs = torch.where(first_is_lower, next_probs[0], next_probs[1])
-            else:
-                next_probs = next_probs.mean(0)
+            # Without CDQ each critic learns from its own target critic's distribution, as in the
+            # report's code (its no-CDQ tasks, LeapCube*, were tuned that way): next_probs stays
+            # [2, batch, atoms], and the loss below pairs target i with critic i.
             target = project_distribution(
                 next_probs, rewards, batch["bootstrap"], batch["discount"], args.v_min, args.v_max
             )

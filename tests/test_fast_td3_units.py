@@ -53,6 +53,21 @@ def test_projection_matches_reference_on_random_targets(num_atoms, v_min, v_max)
     np.testing.assert_allclose(ours.sum(1), 1.0, atol=1e-5)
 
 
+def test_projection_of_one_target_per_critic_projects_each_alone():
+    # [critics, batch, atoms] (the no-CDQ target): each critic's slice as if projected on its own
+    rng = np.random.default_rng(2)
+    num_atoms, v_min, v_max, batch = 21, -10.0, 10.0, 32
+    probs = np.stack([random_probs(rng, batch, num_atoms) for _ in range(2)])
+    rewards = rng.uniform(-4.0, 4.0, batch)
+    bootstrap = (rng.uniform(size=batch) > 0.2).astype(float)
+    discount = 0.99 ** rng.integers(1, 4, batch)
+    both = project(probs, rewards, bootstrap, discount, v_min, v_max)
+    assert both.shape == (2, batch, num_atoms)
+    for critic in range(2):
+        expected = reference_projection(probs[critic], rewards, bootstrap, discount, v_min, v_max)
+        np.testing.assert_allclose(both[critic], expected, atol=2e-5)
+
+
 def test_projection_edge_cases():
     num_atoms, v_min, v_max = 11, -5.0, 5.0  # support points at the integers
     rng = np.random.default_rng(1)
@@ -335,10 +350,19 @@ def test_cdq_target_uses_the_critic_with_the_smaller_value(monkeypatch):
     # CDQ: the target is critic 1's distribution (all mass on -1), the smaller expected value
     torch.testing.assert_close(captured["probs"].argmax(-1), torch.zeros(8, dtype=torch.long))
     agent.args.use_cdq = False
+    # without CDQ each critic's own: critic 0 learns towards +1 and critic 1 towards -1 (as in the
+    # report's code; the mean of the two would put half the mass on each end for both)
+    target = {}
+
+    def loss_spy(*arguments):
+        target["dist"] = original(*arguments)
+        return target["dist"]
+
+    monkeypatch.setattr(fast_td3, "project_distribution", loss_spy)
     agent.update_critic(batch)
-    # without CDQ: the mean of the two, half the mass on each end
-    torch.testing.assert_close(captured["probs"][:, 0], torch.full((8,), 0.5), atol=1e-4, rtol=0)
-    torch.testing.assert_close(captured["probs"][:, 2], torch.full((8,), 0.5), atol=1e-4, rtol=0)
+    assert target["dist"].shape == (2, 8, 3)
+    torch.testing.assert_close(target["dist"][0], torch.tensor([0.0, 0.0, 1.0]).expand(8, 3), atol=1e-4, rtol=0)
+    torch.testing.assert_close(target["dist"][1], torch.tensor([1.0, 0.0, 0.0]).expand(8, 3), atol=1e-4, rtol=0)
 
 
 @pytest.mark.parametrize("module", [fast_td3, fast_sac], ids=["fast_td3", "fast_sac"])

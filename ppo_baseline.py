@@ -30,7 +30,8 @@ recipe for a few CPU envs), in the manner of rsl_rl and Brax PPO:
   sampled unbounded, the env gets clamp(a, -1, 1) and the log-prob is the unclamped sample's
   (Brax uses a tanh-squashed Gaussian instead). The deterministic evaluation policy is the mean.
 - Speed: bf16 autocast and torch.compile (CUDA graphs with mode reduce-overhead), both
-  switchable; no host syncs in the loop except at logging intervals.
+  switchable. Rollouts and updates never wait for the host; only metrics rows, evaluations and
+  checkpoints do, and the envs simulated on the CPU (gymnasium, HumanoidBench) at every step.
 
 Run ``python ppo_baseline.py --env T1JoystickFlatTerrain`` (defaults from hparams.yaml, section
 ``ppo``; ``--help`` shows the values that will run for that env).
@@ -100,7 +101,8 @@ class Args:
     resume: str | None = None
     """checkpoint to continue from; its config is the base and flags given here override it"""
     log_interval: int
-    """iterations (rollout + update) between metrics rows (the only host syncs of the loop)"""
+    """iterations (rollout + update) between metrics rows (with evaluations and checkpoints, the
+    loop's only host syncs)"""
     eval_interval: int
     """iterations between evaluations of the deterministic policy (0: only at the end)"""
     save_interval: int

@@ -192,8 +192,8 @@ def test_soft_target_shifts_the_support_by_minus_alpha_log_pi(monkeypatch):
     expected_values = torch.tensor([2.0, 2.5, 1.0, 1.0])
     torch.testing.assert_close((captured["target"] * support).sum(-1), expected_values, atol=1e-4, rtol=0)
     torch.testing.assert_close(captured["target"][1, 7:9], torch.tensor([0.5, 0.5]), atol=1e-4, rtol=0)
-    # without CDQ each critic's own target: critic 0 as above, critic 1 (z = 4) shifted by 2 more
-    # where it bootstraps
+    # without CDQ each critic's own target: critic 0's as above, critic 1's (z = 4) higher by
+    # discount x 2 where it bootstraps
     agent.args.use_cdq = False
     agent.update_critic(batch)
     assert captured["target"].shape == (2, 4, 11)

@@ -343,7 +343,8 @@ def test_cdq_target_uses_the_critic_with_the_smaller_value(monkeypatch):
 
     def spy(next_probs, *rest):
         captured["probs"] = next_probs
-        return original(next_probs, *rest)
+        captured["target"] = original(next_probs, *rest)
+        return captured["target"]
 
     monkeypatch.setattr(fast_td3, "project_distribution", spy)
     agent.update_critic(batch)
@@ -352,17 +353,10 @@ def test_cdq_target_uses_the_critic_with_the_smaller_value(monkeypatch):
     agent.args.use_cdq = False
     # without CDQ each critic's own: critic 0 learns towards +1 and critic 1 towards -1 (as in the
     # report's code; the mean of the two would put half the mass on each end for both)
-    target = {}
-
-    def loss_spy(*arguments):
-        target["dist"] = original(*arguments)
-        return target["dist"]
-
-    monkeypatch.setattr(fast_td3, "project_distribution", loss_spy)
     agent.update_critic(batch)
-    assert target["dist"].shape == (2, 8, 3)
-    torch.testing.assert_close(target["dist"][0], torch.tensor([0.0, 0.0, 1.0]).expand(8, 3), atol=1e-4, rtol=0)
-    torch.testing.assert_close(target["dist"][1], torch.tensor([1.0, 0.0, 0.0]).expand(8, 3), atol=1e-4, rtol=0)
+    assert captured["target"].shape == (2, 8, 3)
+    torch.testing.assert_close(captured["target"][0], torch.tensor([0.0, 0.0, 1.0]).expand(8, 3), atol=1e-4, rtol=0)
+    torch.testing.assert_close(captured["target"][1], torch.tensor([1.0, 0.0, 0.0]).expand(8, 3), atol=1e-4, rtol=0)
 
 
 @pytest.mark.parametrize("module", [fast_td3, fast_sac], ids=["fast_td3", "fast_sac"])

@@ -406,6 +406,13 @@ def load_checkpoint(path: str | Path) -> dict:
             raise ConfigError(f"{path} was written by {writer}, not fast_sac.py; resume it with "
                               f"python {writer} --resume {path}")
         raise ConfigError(f"{path} is not a fast_sac.py checkpoint; pass a file from <run>/checkpoints/")
+    # save_checkpoint's layout: a file with the tag but without it (made or edited by hand) would
+    # otherwise fail deep in train(), after the envs have started
+    layout = {"config": dict, "agent": dict, "counters": dict, "rng": dict}
+    broken = [key for key, kind in layout.items() if not isinstance(checkpoint.get(key), kind)]
+    if broken:
+        raise ConfigError(f"{path} is not a complete fast_sac.py checkpoint (no {', '.join(broken)}); "
+                          "pass a file from <run>/checkpoints/")
     buffer_path = Path(path).with_suffix(".buffer")
     if buffer_path.exists():  # mapped, not read: train() copies it into the buffer it allocates
         try:
@@ -1177,11 +1184,16 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     counters = {"iteration": 0, "updates": 0, "wall_time_s": 0.0}
     total_iterations = max(1, args.total_steps // args.num_envs)
     if checkpoint is not None:
-        agent.load_full_state(checkpoint["agent"])
+        try:  # shapes and contents only meet the agent here (load_checkpoint checked the layout)
+            agent.load_full_state(checkpoint["agent"])
+            restore_rng(checkpoint["rng"])
+        except (KeyError, RuntimeError, TypeError, ValueError) as error:
+            raise ConfigError(f"checkpoint {args.resume} does not load into {args.env}'s agent "
+                              f"({' '.join(str(error).split())}); resume a checkpoint fast_sac.py wrote for "
+                              "this env, or start a new run") from None
         counters.update(checkpoint["counters"])
         # the schedule from this run's flags (--critic-lr, --total-steps, ...) from the first update on
         agent.set_learning_rates(counters["iteration"] / total_iterations)
-        restore_rng(checkpoint["rng"])
         if "replay_buffer" in checkpoint:
             try:
                 buffer.load_state_dict(checkpoint.pop("replay_buffer"))

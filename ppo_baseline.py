@@ -381,6 +381,13 @@ def load_checkpoint(path: str | Path) -> dict:
             raise ConfigError(f"{path} was written by {writer}, not {SCRIPT}; resume it with "
                               f"python {writer} --resume {path}")
         raise ConfigError(f"{path} is not a {SCRIPT} checkpoint; pass a file from <run>/checkpoints/")
+    # save_checkpoint's layout: a file with the tag but without it (made or edited by hand) would
+    # otherwise fail deep in train(), after the envs have started
+    layout = {"config": dict, "agent": dict, "counters": dict, "rng": dict}
+    broken = [key for key, kind in layout.items() if not isinstance(checkpoint.get(key), kind)]
+    if broken:
+        raise ConfigError(f"{path} is not a complete {SCRIPT} checkpoint (no {', '.join(broken)}); "
+                          "pass a file from <run>/checkpoints/")
     return checkpoint
 
 
@@ -941,9 +948,14 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
                              envs.num_actions, device)
     counters = {"iteration": 0, "updates": 0, "wall_time_s": 0.0}
     if checkpoint is not None:
-        agent.load_full_state(checkpoint["agent"])
+        try:  # shapes and contents only meet the agent here (load_checkpoint checked the layout)
+            agent.load_full_state(checkpoint["agent"])
+            restore_rng(checkpoint["rng"])
+        except (KeyError, RuntimeError, TypeError, ValueError) as error:
+            raise ConfigError(f"checkpoint {args.resume} does not load into {args.env}'s agent "
+                              f"({' '.join(str(error).split())}); resume a checkpoint {SCRIPT} wrote for "
+                              "this env, or start a new run") from None
         counters.update(checkpoint["counters"])
-        restore_rng(checkpoint["rng"])
     steps_per_iteration = args.num_envs * args.num_steps_per_env
     total_iterations = max(1, args.total_steps // steps_per_iteration)
 

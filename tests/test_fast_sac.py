@@ -423,6 +423,26 @@ def test_resume_refuses_a_different_env_or_architecture(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["final.pt"]
 
 
+def test_incomplete_or_misfitting_checkpoint_is_refused_and_left_alone(tmp_path, capsys):
+    args = small_args()
+    misfit = tmp_path / "misfit.pt"
+    # networks for a 4-dimensional observation (Pendulum's has 3): only the agent built for the env finds it
+    fast_sac.save_checkpoint(misfit, fast_sac.FastSAC(args, 4, 4, 1, "cpu"), args,
+                             {"iteration": 1, "updates": 0, "wall_time_s": 0.0})
+    incomplete = tmp_path / "incomplete.pt"
+    torch.save({key: value for key, value in torch.load(misfit, weights_only=False).items() if key != "agent"},
+               incomplete)
+    out = tmp_path / "resumed"
+    text = run_bad(["--resume", str(incomplete), "--out", str(out)], capsys)
+    assert text == (f"fast_sac.py: error: {incomplete} is not a complete fast_sac.py checkpoint (no agent); "
+                    "pass a file from <run>/checkpoints/")
+    text = run_bad(["--resume", str(misfit), "--out", str(out), "--num-eval-envs", "2"], capsys)
+    assert text.startswith(f"fast_sac.py: error: checkpoint {misfit} does not load into Pendulum-v1's agent "
+                           "(Error(s) in loading state_dict for FastSAC: size mismatch for ")
+    assert text.endswith("); resume a checkpoint fast_sac.py wrote for this env, or start a new run")
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["incomplete.pt", "misfit.pt"]
+
+
 def test_unknown_env_and_missing_env(tmp_path, capsys):
     out = tmp_path / "run"
     text = run_bad(["--env", "Pendulm-v1", "--out", str(out)], capsys)

@@ -141,7 +141,8 @@ def test_corrupt_checkpoint_is_refused_and_left_alone(tmp_path, capsys):
     assert bad.read_bytes() == b"not a checkpoint at all"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["final.pt"]
     old_version = tmp_path / "old.pt"
-    torch.save({"algorithm": "fast_td3", "config": {"env": "Pendulum-v1", "num_updatez": 2}}, old_version)
+    torch.save({"algorithm": "fast_td3", "config": {"env": "Pendulum-v1", "num_updatez": 2}, "agent": {},
+                "counters": {"env_steps": 0}, "rng": {}}, old_version)
     text = run_bad(["--resume", str(old_version)], capsys)
     assert text == f"fast_td3.py: error: checkpoint {old_version}: unknown key 'num_updatez'; remove it"
     other = tmp_path / "other.pt"
@@ -152,6 +153,35 @@ def test_corrupt_checkpoint_is_refused_and_left_alone(tmp_path, capsys):
     text = run_bad(["--resume", str(other)], capsys)
     assert text == (f"fast_td3.py: error: {other} was written by ppo_baseline.py, not fast_td3.py; "
                     f"resume it with python ppo_baseline.py --resume {other}")
+
+
+def test_incomplete_or_misfitting_checkpoint_is_refused_and_left_alone(tmp_path, capsys):
+    out = tmp_path / "run"
+    fast_td3.main(["--env", "Pendulum-v1", "--total-steps", "100", "--out", str(out), "--save-buffer", "never", *TINY])
+    saved = torch.load(out / "checkpoints" / "final.pt", weights_only=False)
+    incomplete = out / "checkpoints" / "incomplete.pt"
+    torch.save({key: value for key, value in saved.items() if key not in ("counters", "rng")}, incomplete)
+    misfit = out / "checkpoints" / "misfit.pt"
+    # networks for a 4-dimensional observation (Pendulum's has 3): only the agent built for the env finds it
+    modules = saved["agent"]["modules"]
+    bad_key = next(key for key, value in modules.items() if value.ndim == 2 and value.shape[1] == 3)
+    modules[bad_key] = torch.zeros(modules[bad_key].shape[0], 4)
+    torch.save(saved, misfit)
+    before = {path: path.read_bytes() for path in out.rglob("*") if path.is_file()}
+    text = run_bad(["--resume", str(incomplete)], capsys)
+    assert text == (f"fast_td3.py: error: {incomplete} is not a complete fast_td3.py checkpoint (no counters, rng); "
+                    "pass a file from <run>/checkpoints/")
+    del saved["counters"]["env_steps"]
+    torch.save(saved, incomplete)
+    before[incomplete] = incomplete.read_bytes()
+    text = run_bad(["--resume", str(incomplete)], capsys)
+    assert text.endswith("is not a complete fast_td3.py checkpoint (no counters.env_steps); "
+                         "pass a file from <run>/checkpoints/")
+    text = run_bad(["--resume", str(misfit)], capsys)
+    assert text.startswith(f"fast_td3.py: error: checkpoint {misfit} does not load into Pendulum-v1's agent "
+                           f"(Error(s) in loading state_dict for FastTD3: size mismatch for {bad_key}: ")
+    assert text.endswith("); resume a checkpoint fast_td3.py wrote for this env, or start a new run")
+    assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
 
 
 def test_resume_refuses_a_different_architecture_and_accepts_more_envs(tmp_path, capsys):

@@ -407,6 +407,27 @@ def test_bad_checkpoints_and_changed_architecture_are_refused(tmp_path, capsys):
     assert sorted(p.name for p in run_dir.rglob("*")) == ["checkpoints", "final.pt"]
 
 
+def test_incomplete_or_misfitting_checkpoint_is_refused_and_left_alone(tmp_path, capsys):
+    config = check_types({**load_layers("Pendulum-v1", "gymnasium"), "env": "Pendulum-v1"}, "hparams.yaml")
+    config.update(actor_hidden_dims=(16,), critic_hidden_dims=(16,), device="cpu", num_envs=2, num_eval_envs=1)
+    args = ppo_baseline.Args(**config)
+    misfit = tmp_path / "misfit.pt"
+    # networks for a 4-dimensional observation (Pendulum's has 3): only the agent built for the env finds it
+    ppo_baseline.save_checkpoint(misfit, PPO(args, 4, 4, 1, "cpu"), args, {"iteration": 1})
+    incomplete = tmp_path / "incomplete.pt"
+    torch.save({key: value for key, value in torch.load(misfit, weights_only=False).items() if key != "rng"},
+               incomplete)
+    out = tmp_path / "resumed"
+    text = run_bad(["--resume", str(incomplete), "--out", str(out)], capsys)
+    assert text == (f"ppo_baseline.py: error: {incomplete} is not a complete ppo_baseline.py checkpoint (no rng); "
+                    "pass a file from <run>/checkpoints/")
+    text = run_bad(["--resume", str(misfit), "--out", str(out)], capsys)
+    assert text.startswith(f"ppo_baseline.py: error: checkpoint {misfit} does not load into Pendulum-v1's agent "
+                           "(Error(s) in loading state_dict for PPO: size mismatch for ")
+    assert text.endswith("); resume a checkpoint ppo_baseline.py wrote for this env, or start a new run")
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["incomplete.pt", "misfit.pt"]
+
+
 def test_env_that_cannot_be_built_stops_before_anything_is_written(tmp_path, capsys, monkeypatch):
     def refuse(name, *args, **kwargs):
         raise ppo_baseline.EnvError(f"this task needs MuJoCo Menagerie's model for {name}")

@@ -971,7 +971,12 @@ class FastSAC(nn.Module):
         for name in ("critic_optimizer", "actor_optimizer", "alpha_optimizer"):
             optimizer = getattr(self, name)
             device = optimizer.param_groups[0]["lr"].device
-            optimizer.load_state_dict(state[name])
+            # capturable/fused are this run's device's (a checkpoint moved between CPU and GPU carries the
+            # other's), and load_state_dict puts Adam's step counters where the loaded flags say
+            own_flags = {key: optimizer.param_groups[0][key] for key in ("capturable", "fused")}
+            saved = state[name]
+            optimizer.load_state_dict({**saved, "param_groups": [{**group, **own_flags}
+                                                                 for group in saved["param_groups"]]})
             # load_state_dict keeps the saved lr tensor (on the CPU); the update reads it on the device.
             # The actor's and critic's lr is the schedule's (rewritten every iteration); the temperature's
             # lr and the weight decay are this run's, so that flags given with --resume take effect (the

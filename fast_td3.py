@@ -874,7 +874,12 @@ class FastTD3(nn.Module):
         self.load_state_dict(state["modules"])
         for name, optimizer in (("critic_optimizer", self.critic_optimizer), ("actor_optimizer", self.actor_optimizer)):
             device = optimizer.param_groups[0]["lr"].device
-            optimizer.load_state_dict(state[name])
+            # capturable/fused are this run's device's (a checkpoint moved between CPU and GPU carries the
+            # other's), and load_state_dict puts Adam's step counters where the loaded flags say
+            own_flags = {key: optimizer.param_groups[0][key] for key in ("capturable", "fused")}
+            saved = state[name]
+            optimizer.load_state_dict({**saved, "param_groups": [{**group, **own_flags}
+                                                                 for group in saved["param_groups"]]})
             # load_state_dict keeps the saved lr tensor (on the CPU); the update reads it on the device.
             # The lr is the schedule's (rewritten every iteration); the weight decay is this run's, so
             # that --weight-decay given with --resume takes effect (the state brings Adam's moments).

@@ -758,7 +758,12 @@ class PPO(nn.Module):
 
     def load_full_state(self, state: dict) -> None:
         self.load_state_dict(state["modules"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        # capturable/fused are this run's device's (a checkpoint moved between CPU and GPU carries the
+        # other's), and load_state_dict puts Adam's step counters where the loaded flags say
+        own_flags = {key: self.optimizer.param_groups[0][key] for key in ("capturable", "fused")}
+        saved = state["optimizer"]
+        self.optimizer.load_state_dict({**saved, "param_groups": [{**group, **own_flags}
+                                                                  for group in saved["param_groups"]]})
         # The saved lr (a tensor, loaded onto the CPU) becomes a device tensor again. Only the adaptive
         # schedule's is state to carry on; a fixed one is this run's, so that --learning-rate given with
         # --resume takes effect (the linear schedule sets it every iteration).

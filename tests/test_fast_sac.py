@@ -260,6 +260,24 @@ def test_checkpoint_round_trip_gives_identical_actions_and_losses(tmp_path):
         assert torch.equal(expected_actor["alpha"], got_actor["alpha"])
 
 
+def test_checkpoint_from_a_gpu_run_takes_this_devices_optimizer_flags():
+    """A CUDA run saves capturable/fused Adam groups; resumed on the CPU (or the other way round) the
+    optimisers must keep this run's flags, which also decide where load_state_dict puts Adam's steps."""
+    args = small_args()
+    agent = fast_sac.FastSAC(args, 3, 3, 1, "cpu")
+    agent.update_critic(random_batch(64))
+    agent.update_actor(random_batch(64))
+    state = agent.full_state()
+    names = ("critic_optimizer", "actor_optimizer", "alpha_optimizer")
+    for name in names:
+        for group in state[name]["param_groups"]:
+            group.update(capturable=True, fused=True)  # as fast_sac.py writes them on CUDA
+    restored = fast_sac.FastSAC(args, 3, 3, 1, "cpu")
+    restored.load_full_state(state)
+    for name in names:
+        assert [(g["capturable"], g["fused"]) for g in getattr(restored, name).param_groups] == [(False, False)]
+
+
 def read_rows(path):
     with open(path) as f:
         return list(csv.DictReader(f))

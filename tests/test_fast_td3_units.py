@@ -307,7 +307,7 @@ def test_checkpoint_round_trip_gives_identical_actions_and_losses(tmp_path):
         agent.update_actor(random_batch(64, seed=seed))
         agent.soft_update(actor_too=False)
     path = tmp_path / "ckpt.pt"
-    fast_td3.save_checkpoint(path, agent, args, {"iteration": 3, "updates": 3, "wall_time_s": 1.0})
+    fast_td3.save_checkpoint(path, agent, args, {"iteration": 3, "env_steps": 3, "updates": 3, "wall_time_s": 1.0})
 
     checkpoint = fast_td3.load_checkpoint(path)
     restored = fast_td3.FastTD3(fast_td3.Args(**checkpoint["config"]), 3, 3, 1, "cpu")
@@ -324,6 +324,28 @@ def test_checkpoint_round_trip_gives_identical_actions_and_losses(tmp_path):
         got_actor = restored.update_actor(random_batch(64, seed=seed))
         assert torch.equal(expected["critic_loss"], got["critic_loss"])
         assert torch.equal(expected_actor["actor_loss"], got_actor["actor_loss"])
+
+
+def test_checkpoint_from_a_gpu_run_takes_this_devices_optimizer_flags():
+    """A CUDA run saves capturable/fused AdamW groups; resumed on the CPU (or the other way round) the
+    optimisers must keep this run's flags, which also decide where load_state_dict puts Adam's steps."""
+    args = small_args()
+    agent = fast_td3.FastTD3(args, 3, 3, 1, "cpu")
+    agent.update_critic(random_batch(64))
+    agent.update_actor(random_batch(64))
+    state = agent.full_state()
+    for name in ("critic_optimizer", "actor_optimizer"):
+        for group in state[name]["param_groups"]:
+            group.update(capturable=True, fused=True)  # as fast_td3.py writes them on CUDA
+    restored = fast_td3.FastTD3(args, 3, 3, 1, "cpu")
+    restored.load_full_state(state)
+    for optimizer in (restored.critic_optimizer, restored.actor_optimizer):
+        assert [(g["capturable"], g["fused"]) for g in optimizer.param_groups] == [(False, False)]
+        assert all(s["step"].item() == 1 for s in optimizer.state.values())
+    torch.manual_seed(5)
+    expected = agent.update_critic(random_batch(64, seed=5))
+    torch.manual_seed(5)
+    assert torch.equal(restored.update_critic(random_batch(64, seed=5))["critic_loss"], expected["critic_loss"])
 
 
 def test_cdq_target_uses_the_critic_with_the_smaller_value(monkeypatch):

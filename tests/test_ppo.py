@@ -180,6 +180,18 @@ def make_agent(**overrides):
     return PPO(ppo_baseline.Args(**config), num_obs=3, num_critic_obs=5, num_actions=2, device="cpu")
 
 
+def test_checkpoint_from_a_gpu_run_takes_this_devices_optimizer_flags():
+    """A CUDA run saves a capturable/fused Adam group; resumed on the CPU (or the other way round) the
+    optimiser must keep this run's flags, which also decide where load_state_dict puts Adam's steps."""
+    agent = make_agent()
+    state = agent.full_state()
+    for group in state["optimizer"]["param_groups"]:
+        group.update(capturable=True, fused=True)  # as ppo_baseline.py writes it on CUDA
+    restored = make_agent()
+    restored.load_full_state(state)
+    assert [(g["capturable"], g["fused"]) for g in restored.optimizer.param_groups] == [(False, False)]
+
+
 def test_batched_rollout_scoring_equals_step_by_step():
     torch.manual_seed(0)
     agent = make_agent()

@@ -133,9 +133,11 @@ suites:
       # unroll_length -> num_steps_per_env, num_updates_per_batch -> num_epochs, entropy_cost ->
       # ent_coef, clipping_epsilon -> clip_coef (unset there: Brax's default 0.3), no learning-rate
       # schedule -> fixed, Brax's value loss 0.5 x vf_loss_coefficient (0.5) x mean squared error ->
-      # value_loss_coef 0.25, no value clipping, swish -> silu, Brax's defaults gae_lambda 0.95 and
-      # init_noise_std 1.0; discounting 0.97 is the suite's plain gamma. num_timesteps 100M, num_evals
-      # 10: an evaluation every ~61 iterations of 8192 x 20 steps.
+      # value_loss_coef 0.25, no value clipping, swish -> silu, Brax's default gae_lambda 0.95;
+      # discounting 0.97 is the suite's plain gamma. num_timesteps 100M, num_evals 10: an evaluation
+      # every ~61 iterations of 8192 x 20 steps. Not Brax's: its policy's std is a state-dependent
+      # softplus (~0.69 at the start) under a tanh squash; this script's is rsl_rl's, one learnt std
+      # per action starting at init_noise_std (rsl_rl's default 1.0), actions clamped to [-1, 1].
       num_envs: 8192
       total_steps: 100_000_000
       num_steps_per_env: 20

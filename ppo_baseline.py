@@ -29,8 +29,8 @@ recipe for a few CPU envs), in the manner of rsl_rl and Brax PPO:
 - The Gaussian's log-std is one learnable vector (state-independent, as rsl_rl); actions are
   sampled unbounded, the env gets clamp(a, -1, 1) and the log-prob is the unclamped sample's
   (Brax uses a tanh-squashed Gaussian instead). The deterministic evaluation policy is the mean.
-- Speed: bf16 autocast and torch.compile (CUDA graphs with mode reduce-overhead), both
-  switchable. Rollouts and updates never wait for the host; only metrics rows, evaluations and
+- Speed: bf16 autocast (hidden layers only: values and means come from fp32 output layers) and
+  torch.compile (CUDA graphs with mode reduce-overhead), both switchable. Rollouts and updates never wait for the host; only metrics rows, evaluations and
   checkpoints do, and the envs simulated on the CPU (gymnasium, HumanoidBench) at every step.
 
 Run ``python ppo_baseline.py --env T1JoystickFlatTerrain`` (defaults from hparams.yaml, section
@@ -454,6 +454,18 @@ def mlp(num_in: int, hidden_dims: tuple[int, ...], num_out: int, activation: str
     return nn.Sequential(*layers, last)
 
 
+def fp32_head(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """The MLP with its last layer in fp32 even under bf16 autocast (--amp). PPO reads its outputs
+    directly: bf16 would round values of ~1.5 to steps of 2**-7 and means to steps of up to 2**-8,
+    noise comparable to the TD residuals, the clip range of the ratios and desired_kl (rsl_rl and
+    the report's Brax PPO run in fp32). The hidden layers, nearly all the FLOPs, stay in bf16."""
+    *body, head = net
+    for layer in body:
+        x = layer(x)
+    with torch.autocast(device_type=x.device.type, enabled=False):
+        return head(x.float())
+
+
 class Actor(nn.Module):
     """Gaussian policy: an MLP for the mean, one learnable log-std per action (state-independent)."""
 
@@ -465,7 +477,7 @@ class Actor(nn.Module):
         self.log_std = nn.Parameter(torch.full((num_actions,), math.log(init_noise_std)))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs)
+        return fp32_head(self.net, obs)
 
 
 class Critic(nn.Module):
@@ -476,7 +488,7 @@ class Critic(nn.Module):
         self.net = mlp(num_critic_obs, hidden_dims, 1, activation, out_gain=1.0)
 
     def forward(self, critic_obs: torch.Tensor) -> torch.Tensor:
-        return self.net(critic_obs).squeeze(-1)
+        return fp32_head(self.net, critic_obs).squeeze(-1)
 
 
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -732,7 +744,7 @@ class PPO(nn.Module):
         loss = policy_loss + args.value_loss_coef * value_loss - args.ent_coef * entropy
         with torch.no_grad():
             kl = gaussian_kl(batch["means"], batch["old_log_std"], mean, log_std).mean()
-            if args.schedule == "adaptive":  # before the step, as rsl_rl and Brax
+            if args.schedule == "adaptive":  # before the step, as rsl_rl
                 adapt_learning_rate(self.lr, kl, args.desired_kl, args.min_lr, args.max_lr)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()

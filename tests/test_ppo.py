@@ -192,6 +192,24 @@ def test_checkpoint_from_a_gpu_run_takes_this_devices_optimizer_flags():
     assert [(g["capturable"], g["fused"]) for g in restored.optimizer.param_groups] == [(False, False)]
 
 
+def test_bf16_autocast_rounds_only_the_hidden_layers():
+    """Under --amp the values and action means come from an fp32 last layer: a bf16 one would put them
+    on bf16's grid (steps of 2**-7 near a value of 1.5), which the ratios, the KL and GAE read."""
+    torch.manual_seed(0)
+    agent = make_agent()
+    obs, critic_obs = torch.randn(256, 3), torch.randn(256, 5)
+    with torch.no_grad():
+        agent.critic.net[-1].bias.fill_(1.5)
+        for net, inputs, output in ((agent.critic.net, critic_obs, agent.critic), (agent.actor.net, obs, agent.actor)):
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                hidden = net[:-1](inputs)
+                got = output(inputs)
+            assert hidden.dtype == torch.bfloat16 and got.dtype == torch.float32
+            head = net[-1]
+            expected = hidden.double() @ head.weight.double().T + head.bias.double()
+            torch.testing.assert_close(got.double(), expected.reshape(got.shape), rtol=0, atol=1e-6)
+
+
 def test_batched_rollout_scoring_equals_step_by_step():
     torch.manual_seed(0)
     agent = make_agent()

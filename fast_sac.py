@@ -104,8 +104,9 @@ class Args:
     """iterations between checkpoints (one is always written at the end)"""
     save_buffer: Literal["on_stop", "always", "never"]
     """also write the replay buffer (<checkpoint>.buffer, only the newest kept) so that --resume
-    continues from the same data: on_stop for the checkpoint a stop signal leaves (preemption,
-    `timeout`, Ctrl-C), always for periodic ones too (each write is buffer_size x num_envs
+    continues from the same data: on_stop for a run that stops short of --total-steps, beside the
+    checkpoint a stop signal leaves (preemption, `timeout`, Ctrl-C) and beside final.pt when
+    --max-wall-time-s ended it; always for every checkpoint (each write is buffer_size x num_envs
     transitions: GiBs). Resumed with an empty buffer, a trained policy can collapse for a while
     (README, Run directory)"""
     render_interval: int
@@ -211,6 +212,10 @@ class Args:
 
 class ConfigError(ValueError):
     """Bad hyperparameters or checkpoint; the message names the problem and the fix."""
+
+
+class NothingToTrain(ConfigError):
+    """A finished run resumed without more steps or time; the message names the flag to raise."""
 
 
 def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
@@ -475,6 +480,20 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
                               f"from the checkpoint's alpha (it started at {base['init_alpha']}): drop the flag, "
                               "or start a new run")
     validate(args)
+    # final.pt's run is done, its final evaluation logged: resumed without more steps or time, it
+    # would only write its files again. (A step_*.pt with the training done owes that evaluation.)
+    if checkpoint is not None and Path(args.resume).name == "final.pt":
+        counters = {"wall_time_s": 0.0, **checkpoint["counters"]}
+        per_iteration, iteration = args.num_envs, counters["iteration"]
+        if max(1, args.total_steps // per_iteration) <= iteration:
+            raise NothingToTrain(f"nothing to train: {args.resume} is at iteration {iteration} "
+                              f"({iteration * per_iteration} env steps) and --total-steps is {args.total_steps}; "
+                              "pass a --total-steps of at least "
+                              f"{(iteration + 1) * per_iteration} (one more iteration) to continue")
+        if args.max_wall_time_s and counters["wall_time_s"] >= args.max_wall_time_s:
+            raise NothingToTrain(f"nothing to train: {args.resume} has trained for {counters['wall_time_s']:.1f} s and "
+                              f"--max-wall-time-s is {args.max_wall_time_s:g}; pass a larger --max-wall-time-s "
+                              "(or 0: no limit) to continue")
     return args, checkpoint
 
 
@@ -1363,7 +1382,8 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
             print(f"stopped by {signal.Signals(stop_signal[0]).name}; continue with --resume "
                   f"{run_dir / 'checkpoints' / name}")
         else:
-            checkpoint_now("final.pt")
+            # ended by --max-wall-time-s, a run is likely to go on under a larger budget (reproduce.py)
+            checkpoint_now("final.pt", on_stop=counters["iteration"] < total_iterations)
     progress.close()
     logger.close()
     envs.close()

@@ -93,8 +93,9 @@ class Args:
     """iterations between checkpoints (one is always written at the end)"""
     save_buffer: Literal["on_stop", "always", "never"]
     """also write the replay buffer (<checkpoint>.buffer, only the newest kept) so that --resume
-    continues from the same data: on_stop for the checkpoint a stop signal leaves (preemption,
-    `timeout`, Ctrl-C), always for periodic ones too (each write is buffer_size x num_envs
+    continues from the same data: on_stop for a run that stops short of --total-steps, beside the
+    checkpoint a stop signal leaves (preemption, `timeout`, Ctrl-C) and beside final.pt when
+    --max-wall-time-s ended it; always for every checkpoint (each write is buffer_size x num_envs
     transitions: GiBs). Resumed with an empty buffer, a trained policy collapses for ~1500
     iterations (README, Run directory)"""
     render_interval: int
@@ -197,6 +198,10 @@ class Args:
 
 class ConfigError(ValueError):
     """Bad hyperparameters or checkpoint; the message names the problem and the fix."""
+
+
+class NothingToTrain(ConfigError):
+    """A finished run resumed without more steps or time; the message names the flag to raise."""
 
 
 def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
@@ -453,6 +458,18 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
                 raise ConfigError(f"--{key.replace('_', '-')} cannot change on resume (the checkpoint has "
                                   f"{saved}); start a new run instead")
     validate(args)
+    # final.pt's run is done, its final evaluation logged: resumed without more steps or time, it
+    # would only write its files again. (A step_*.pt with the training done owes that evaluation.)
+    if checkpoint is not None and Path(args.resume).name == "final.pt":
+        counters = {"wall_time_s": 0.0, **checkpoint["counters"]}
+        if args.total_steps - counters["env_steps"] < args.num_envs:
+            raise NothingToTrain(f"nothing to train: {args.resume} is at {counters['env_steps']} env steps and "
+                              f"--total-steps is {args.total_steps}; pass a --total-steps of at least "
+                              f"{counters['env_steps'] + args.num_envs} (one more iteration) to continue")
+        if args.max_wall_time_s and counters["wall_time_s"] >= args.max_wall_time_s:
+            raise NothingToTrain(f"nothing to train: {args.resume} has trained for {counters['wall_time_s']:.1f} s and "
+                              f"--max-wall-time-s is {args.max_wall_time_s:g}; pass a larger --max-wall-time-s "
+                              "(or 0: no limit) to continue")
     return args, checkpoint
 
 
@@ -1267,7 +1284,8 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
             print(f"stopped by {signal.Signals(stop_signal[0]).name}; continue with --resume "
                   f"{run_dir / 'checkpoints' / name}")
         else:
-            checkpoint_now("final.pt")
+            # ended by --max-wall-time-s, a run is likely to go on under a larger budget (reproduce.py)
+            checkpoint_now("final.pt", on_stop=counters["env_steps"] < total_steps)
     progress.close()
     logger.close()
     envs.close()

@@ -29,9 +29,10 @@ recipe for a few CPU envs), in the manner of rsl_rl and Brax PPO:
 - The Gaussian's log-std is one learnable vector (state-independent, as rsl_rl); actions are
   sampled unbounded, the env gets clamp(a, -1, 1) and the log-prob is the unclamped sample's
   (Brax uses a tanh-squashed Gaussian instead). The deterministic evaluation policy is the mean.
-- Speed: bf16 autocast (hidden layers only: values and means come from fp32 output layers) and
-  torch.compile (CUDA graphs with mode reduce-overhead), both switchable. Rollouts and updates never wait for the host; only metrics rows, evaluations and
-  checkpoints do, and the envs simulated on the CPU (gymnasium, HumanoidBench) at every step.
+- Speed: bf16 autocast (hidden layers only: values and means come from fp32 output layers)
+  and torch.compile (CUDA graphs with mode reduce-overhead), both switchable. Rollouts and
+  updates never wait for the host; only metrics rows, evaluations and checkpoints do, and the envs
+  simulated on the CPU (gymnasium, HumanoidBench) at every step.
 
 Run ``python ppo_baseline.py --env T1JoystickFlatTerrain`` (defaults from hparams.yaml, section
 ``ppo``; ``--help`` shows the values that will run for that env).
@@ -196,6 +197,10 @@ FROZEN_ON_RESUME = ("env", "num_envs", "num_steps_per_env", "actor_hidden_dims",
 
 class ConfigError(ValueError):
     """Bad hyperparameters or checkpoint; the message names the problem and the fix."""
+
+
+class NothingToTrain(ConfigError):
+    """A finished run resumed without more steps or time; the message names the flag to raise."""
 
 
 def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
@@ -433,6 +438,20 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
                     "start a new run instead"
                 )
     validate(args)
+    # final.pt's run is done, its final evaluation logged: resumed without more steps or time, it
+    # would only write its files again. (A step_*.pt with the training done owes that evaluation.)
+    if checkpoint is not None and Path(args.resume).name == "final.pt":
+        counters = {"wall_time_s": 0.0, **checkpoint["counters"]}
+        per_iteration, iteration = args.num_envs * args.num_steps_per_env, counters["iteration"]
+        if max(1, args.total_steps // per_iteration) <= iteration:
+            raise NothingToTrain(f"nothing to train: {args.resume} is at iteration {iteration} "
+                              f"({iteration * per_iteration} env steps) and --total-steps is {args.total_steps}; "
+                              "pass a --total-steps of at least "
+                              f"{(iteration + 1) * per_iteration} (one more iteration) to continue")
+        if args.max_wall_time_s and counters["wall_time_s"] >= args.max_wall_time_s:
+            raise NothingToTrain(f"nothing to train: {args.resume} has trained for {counters['wall_time_s']:.1f} s and "
+                              f"--max-wall-time-s is {args.max_wall_time_s:g}; pass a larger --max-wall-time-s "
+                              "(or 0: no limit) to continue")
     return args, checkpoint
 
 

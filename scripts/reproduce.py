@@ -11,10 +11,12 @@ interruption: a script whose furthest checkpoint is ``checkpoints/final.pt`` is 
 larger ``-- --total-steps``), one whose furthest is a ``step_*.pt`` resumes from it, one that
 never wrote a checkpoint is moved aside and starts again, the rest start. OUT's runs must be of
 ``--env``. SIGTERM or Ctrl-C is passed on to the running script, which writes a checkpoint and
-stops; so is the script's exit status. Flags after ``--`` go to every script, when it starts and
-when it resumes (they must be flags all of them know, for example ``--seed 2``; a resumed script
-refuses those it cannot change). With ``--reference``, writes ``OUT/curves.png`` and prints every
-curve read off at the ``--at`` times (see scripts/plot_curves.py).
+stops (exit status 0); reproduce then stops too, with the status a shell gives a command that
+signal stopped (128 + its number: 143, 130). A script that fails stops it with the script's
+status. Flags after ``--`` go to every script, when it starts and when it resumes (they must be
+flags all of them know, for example ``--seed 2``; a resumed script refuses those it cannot change).
+With ``--reference``, writes ``OUT/curves.png`` and prints every curve read off at the ``--at``
+times (see scripts/plot_curves.py).
 """
 
 from __future__ import annotations
@@ -180,6 +182,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             module.parse_args(flags)
         except (module.ConfigError, EnvError) as error:
+            if isinstance(error, module.NothingToTrain) and isinstance(command, str):
+                continue  # a finished run, resumed as it is: skipped below
             print(f"reproduce: {script}.py: error: {error}", file=sys.stderr)
             return 2
         except SystemExit as stop:  # an unknown or malformed flag, reported by the script's parser
@@ -192,7 +196,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"reproduce: {' '.join(command[1:])}", flush=True)
         status = run(command)
         if status in (128 + signal.SIGTERM, 128 + signal.SIGINT):
-            print(f"reproduce: {script} stopped (exit status {status}); run the same command again to continue")
+            name = signal.Signals(status - 128).name
+            print(f"reproduce: {script} stopped by {name}; run the same command again to continue from its "
+                  "newest checkpoint")
             return status
         if status != 0:
             print(f"reproduce: {script} failed (exit status {status}); fix the error above, then run the same "

@@ -123,7 +123,8 @@ def test_sigterm_reaches_the_running_script_and_stops_the_rest(tmp_path):
     stdout, stderr = process.communicate(timeout=120)
     assert process.returncode == 128 + signal.SIGTERM, stderr[-2000:]
     assert len(list((out / "fast_td3" / "checkpoints").glob("step_*.pt"))) == 1
-    assert "reproduce: fast_td3 stopped (exit status 143); run the same command again to continue" in stdout
+    assert ("reproduce: fast_td3 stopped by SIGTERM; run the same command again to continue from its newest "
+            "checkpoint") in stdout
     assert not (out / "ppo_baseline").exists()
 
 

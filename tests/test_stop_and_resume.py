@@ -165,10 +165,20 @@ def test_a_final_evaluation_cut_short_runs_on_resume(tmp_path, monkeypatch, modu
         rows = list(csv.DictReader(f))
     assert int(rows[-1]["env_steps"]) == 4 * per_iteration and math.isfinite(float(rows[-1]["eval_return"]))
     assert [row for row in rows if math.isfinite(float(row["eval_return"] or "nan"))] == rows[-1:]
-    # final.pt's final evaluation is logged already: resuming it evaluates no more
-    module.main(["--resume", str(out / "checkpoints" / "final.pt")])
-    with open(out / "metrics.csv") as f:
-        assert list(csv.DictReader(f)) == rows
+    assert not (out / "checkpoints" / "final.buffer").exists()  # it reached --total-steps: done, no buffer
+    # final.pt's final evaluation is logged already: resumed without more steps, it is refused
+    # before anything is written
+    before = {path: path.read_bytes() for path in out.rglob("*") if path.is_file()}
+    final_pt = out / "checkpoints" / "final.pt"
+    with pytest.raises(SystemExit) as stop:
+        module.main(["--resume", str(final_pt)])
+    expected = (f"nothing to train: {final_pt} is at {4 * per_iteration} env steps and --total-steps is "
+                f"{4 * per_iteration}; pass a --total-steps of at least {5 * per_iteration} (one more iteration)"
+                if module is fast_td3 else
+                f"nothing to train: {final_pt} is at iteration 4 ({4 * per_iteration} env steps) and --total-steps is "
+                f"{4 * per_iteration}; pass a --total-steps of at least {5 * per_iteration} (one more iteration)")
+    assert stop.value.code == f"{module.__name__}.py: error: {expected} to continue"
+    assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
 
 
 @pytest.mark.parametrize("save_buffer", ["always", "on_stop"])
@@ -236,10 +246,18 @@ def test_max_wall_time_stops_with_a_final_evaluation(tmp_path, module, tiny, per
     assert 4.0 <= final["wall_time_s"] < 30.0 and per_iteration * final["iteration"] < 10_000_000
     assert row["env_steps"] == per_iteration * final["iteration"] == env_steps_column(out / "metrics.csv")[-1]
     assert float(row["eval_return"]) < 0  # evaluated at the end (Pendulum returns are negative)
+    # stopped short of --total-steps, an off-policy run keeps its buffer for a larger budget (on_stop)
+    buffers = sorted(p.name for p in (out / "checkpoints").glob("*.buffer"))
+    assert buffers == ([] if module is ppo_baseline else ["final.buffer"])
     # the budget counts across resumes: a resume under the same budget has nothing left to do
-    module.main(["--resume", str(out / "checkpoints" / "final.pt")])
-    again = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["counters"]
-    assert again["iteration"] == final["iteration"]
+    final_pt = out / "checkpoints" / "final.pt"
+    before = {path: path.read_bytes() for path in out.rglob("*") if path.is_file()}
+    with pytest.raises(SystemExit) as stop:
+        module.main(["--resume", str(final_pt)])
+    assert stop.value.code.endswith(
+        f"error: nothing to train: {final_pt} has trained for {final['wall_time_s']:.1f} s and --max-wall-time-s "
+        "is 4; pass a larger --max-wall-time-s (or 0: no limit) to continue")
+    assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
 
 
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)

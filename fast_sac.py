@@ -380,8 +380,11 @@ def validate(args: Args) -> None:
                               "pass another --out")
         own_run = in_run_dir and existing.resolve() == run_dir_of(args.resume)
         if not own_run and ((existing / "metrics.csv").exists() or any((existing / "checkpoints").glob("*.pt"))):
-            raise ConfigError(f"--out {args.out} already holds a run; continue it with --resume "
-                              f"{existing / 'checkpoints'}/<checkpoint>.pt, or pass a new --out")
+            resume = f"--resume {existing / 'checkpoints'}/<checkpoint>.pt"
+            writer = checkpoint_writer(existing)
+            if writer not in (None, "fast_sac.py"):  # another script's run: its own --resume continues it
+                resume = f"python {writer} {resume}"
+            raise ConfigError(f"--out {args.out} already holds a run; continue it with {resume}, or pass a new --out")
 
 
 # What the networks' shapes and inputs depend on (obs_normalization: they learnt on normalised
@@ -390,6 +393,14 @@ def validate(args: Args) -> None:
 # must keep them.
 FIXED_ON_RESUME = ("env", "num_envs", "actor_hidden_dims", "critic_hidden_dims", "num_atoms", "v_min", "v_max",
                    "obs_normalization", "actor_init_scale")
+
+
+def checkpoint_writer(run_dir: Path) -> str | None:
+    """The script that wrote the checkpoints in run_dir/checkpoints (None: none is readable)."""
+    for path in sorted((run_dir / "checkpoints").glob("*.pt")):
+        with contextlib.suppress(Exception):  # a checkpoint being written, or not one at all
+            return CHECKPOINT_WRITERS[torch.load(path, map_location="cpu", weights_only=False, mmap=True)["algorithm"]]
+    return None
 
 
 def run_dir_of(checkpoint_path: str | Path) -> Path:

@@ -272,6 +272,19 @@ def test_a_fresh_run_into_a_directory_that_holds_a_run_is_refused(tmp_path, caps
     assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
 
 
+def test_an_out_that_holds_another_scripts_run_names_that_script(tmp_path):
+    out = tmp_path / "run"
+    fast_sac.main(["--env", "Pendulum-v1", "--total-steps", "4", "--out", str(out), *OFF_POLICY])
+    before = {path: path.read_bytes() for path in out.rglob("*") if path.is_file()}
+    for module, tiny, _ in [param.values for param in SCRIPTS]:
+        with pytest.raises(SystemExit) as stop:
+            module.main(["--env", "Pendulum-v1", "--out", str(out), *tiny])
+        fix = "" if module is fast_sac else "python fast_sac.py "
+        assert stop.value.code == (f"{module.__name__}.py: error: --out {out} already holds a run; continue it with "
+                                   f"{fix}--resume {out / 'checkpoints'}/<checkpoint>.pt, or pass a new --out")
+    assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
+
+
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
 def test_an_out_that_cannot_be_created_is_refused_before_the_envs_start(tmp_path, module, tiny, per_iteration):
     # it used to surface as mkdir's traceback once the envs were built

@@ -6,8 +6,11 @@
 
 ``--reference`` is one of the report's curve files (``{task: {algorithm: curve}}``, or ``{task:
 curve}`` for a single algorithm as in humanoidbench_result.json; a curve holds ``time``,
-``env_step``, ``return`` and optionally ``return_min``/``return_max``). Each ``--run`` is a
-metrics.csv of fast_td3.py, fast_sac.py or ppo_baseline.py; only its rows with an evaluation count.
+``env_step``, ``return`` and optionally ``return_min``/``return_max``). ``--task`` is the file's
+name for the task or the name a script trains it under (T1JoystickFlat, h1hand-walk-v0;
+HBLike-H1Walk-v0 is read against the report's h1hand_walk). Each ``--run`` is a metrics.csv of
+fast_td3.py, fast_sac.py or ppo_baseline.py; only its rows with an evaluation count, and a run
+whose config.yaml names another task is drawn with a note saying so.
 ``--x`` picks wall-clock seconds (the runs' ``wall_time_s``, which leaves evaluations out) or
 environment steps. ``--at`` prints every curve's return at those x values, interpolated linearly
 between its points (blank outside a curve's range), with the run's nearest evaluation beside it.
@@ -19,10 +22,12 @@ import argparse
 import csv
 import json
 import math
+import re
 import typing
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 # (column in metrics.csv, key in the report's curves, axis label)
 AXES = {"time": ("wall_time_s", "time", "wall-clock time (s)"), "steps": ("env_steps", "env_step", "environment steps")}
@@ -32,8 +37,41 @@ def fail(message: str) -> typing.NoReturn:
     raise SystemExit(f"plot_curves.py: error: {message}")
 
 
-def reference_curves(path: Path, task: str) -> dict[str, dict[str, list[float]]]:
-    """The report's curves for ``task``, by algorithm."""
+HBLIKE_CAVEAT = (" (HumanoidBench's H1 with hands, 61 actions; HBLike's H1 has none, 19 actions, so it is a "
+                 "comparison of like tasks, not of one task)")
+
+
+def report_task(task: str, report_tasks: typing.Iterable[str]) -> str | None:
+    """The name the report's curve file gives ``task``, or None. Besides the file's own names, this
+    takes what the scripts take: Playground's short aliases (T1JoystickFlat), HumanoidBench ids
+    (h1hand-walk-v0 is the report's h1hand_walk) and the HumanoidBench-like ids (HBLike-H1Walk-v0:
+    the report trained h1hand_walk, HumanoidBench's H1 with hands)."""
+    from envs.playground import ALIASES
+
+    report_tasks = set(report_tasks)
+    if task in report_tasks:
+        return task
+    candidates = [ALIASES.get(task, task)]
+    if match := re.fullmatch(r"(\w+?)-(\w+)-v\d+", task):  # HumanoidBench: robot-task-v0 -> robot_task
+        candidates.append(f"{match[1]}_{match[2]}")
+    if match := re.fullmatch(r"HBLike-H1(\w+)-v\d+", task):
+        candidates.append(f"h1hand_{match[1].lower()}")
+    return next((name for name in candidates if name in report_tasks), None)
+
+
+def run_task(metrics: Path) -> str | None:
+    """The env of the run whose metrics.csv is ``metrics``, from the config.yaml every run writes
+    beside it; None when there is none to read."""
+    try:
+        with open(metrics.parent / "config.yaml") as f:
+            env = yaml.safe_load(f).get("env")
+    except (OSError, yaml.YAMLError, AttributeError):
+        return None
+    return env if isinstance(env, str) else None
+
+
+def reference_curves(path: Path, task: str) -> tuple[str, dict[str, dict[str, list[float]]]]:
+    """The file's name for ``task`` (:func:`report_task`) and the report's curves of it, by algorithm."""
     try:
         with open(path) as f:
             data = json.load(f)
@@ -43,15 +81,19 @@ def reference_curves(path: Path, task: str) -> dict[str, dict[str, list[float]]]
         fail(f"--reference {path} is not JSON ({error}); pass one of the report's paper_curves/*.json")
     if not isinstance(data, dict):
         fail(f"--reference {path} is not a {{task: curves}} file; pass one of the report's paper_curves/*.json")
-    if task not in data:
+    name = report_task(task, data)
+    if name is None:
         fail(f"{path} has no task {task!r}; it has {', '.join(sorted(data))}: pass --task with one of them")
-    entry = data[task]
+    if name != task:
+        print(f"plot_curves.py: --task {task}: the report's curve of it in {path} is {name}"
+              + (HBLIKE_CAVEAT if task.startswith("HBLike-") else ""))
+    entry = data[name]
     curves = {"FastTD3": entry} if isinstance(entry, dict) and "return" in entry else entry
     if not (isinstance(curves, dict) and all(isinstance(curve, dict) and {"time", "env_step", "return"} <= set(curve)
                                              for curve in curves.values())):
-        fail(f"{path}: {task} does not hold curves (time, env_step and return lists); pass one of the report's "
+        fail(f"{path}: {name} does not hold curves (time, env_step and return lists); pass one of the report's "
              "paper_curves/*.json")
-    return curves
+    return name, curves
 
 
 def run_curve(path: Path) -> dict[str, list[float]]:
@@ -104,7 +146,8 @@ def main(argv: list[str] | None = None) -> dict[str, list[float]]:
     parser = argparse.ArgumentParser(prog="plot_curves.py", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--reference", type=Path, required=True, help="one of the report's paper_curves/*.json")
-    parser.add_argument("--task", required=True, help="the task's name in that file (T1JoystickFlatTerrain, ...)")
+    parser.add_argument("--task", required=True,
+                        help="the task's name in that file, or a script's (T1JoystickFlat, HBLike-H1Walk-v0, ...)")
     parser.add_argument("--run", action="append", default=[], metavar="LABEL=METRICS_CSV",
                         help="a run to draw (repeatable)")
     parser.add_argument("--x", choices=sorted(AXES), default="time")
@@ -114,6 +157,8 @@ def main(argv: list[str] | None = None) -> dict[str, list[float]]:
     for spec in args.run:
         if "=" not in spec:
             parser.error(f"--run {spec!r}: write LABEL=PATH, for example FastTD3=runs/t1/metrics.csv")
+    if not args.at and args.out is None:
+        parser.error("nothing to do: pass --at X [X ...] to read the curves off, --out FILE to plot them, or both")
     labels = [spec.split("=", 1)[0] for spec in args.run]
     if len(set(labels)) < len(labels):
         parser.error(f"--run labels must differ (each is a curve's name); {labels} repeats one")
@@ -131,8 +176,14 @@ def main(argv: list[str] | None = None) -> dict[str, list[float]]:
             parser.error(f"--out {args.out} is a directory; pass a file name, for example {args.out / 'curves.png'}")
 
     _, key, label = AXES[args.x]
-    curves = {f"report: {name}": curve for name, curve in reference_curves(args.reference, args.task).items()}
+    task, report = reference_curves(args.reference, args.task)
+    curves = {f"report: {name}": curve for name, curve in report.items()}
     runs = {name: run_curve(Path(path)) for name, path in (spec.split("=", 1) for spec in args.run)}
+    for spec in args.run:  # a run of another task still plots: the note only says so
+        path = Path(spec.split("=", 1)[1])
+        env = run_task(path)
+        if env is not None and report_task(env, [task]) is None:
+            print(f"plot_curves.py: note: {path} is a run of {env}, not of {task}")
     curves.update(runs)
 
     readings = {name: [read_off(curve, key, x) for x in args.at] for name, curve in curves.items()}
@@ -162,7 +213,7 @@ def main(argv: list[str] | None = None) -> dict[str, list[float]]:
                                   color=line.get_color())
         axes.set_xlabel(label)
         axes.set_ylabel("evaluation return")
-        axes.set_title(args.task)
+        axes.set_title(task)
         axes.grid(alpha=0.3)
         axes.legend()
         figure.tight_layout()

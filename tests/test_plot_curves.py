@@ -60,16 +60,48 @@ def test_a_single_algorithm_file_and_bad_input_are_named(files, tmp_path):
     assert plot_curves.main(["--reference", str(single), "--task", "h1hand_walk", "--at", "50"]) == {
         "report: FastTD3": [5.0]}
     with pytest.raises(SystemExit, match=r"has no task 'Tsk'; it has Task"):
-        plot_curves.main(["--reference", str(reference), "--task", "Tsk"])
+        plot_curves.main(["--reference", str(reference), "--task", "Tsk", "--at", "0"])
     empty = tmp_path / "empty.csv"
     write_metrics(empty, [{"env_steps": 10, "wall_time_s": 1.0, "eval_return": "nan", "train_return": 0.0}])
     with pytest.raises(SystemExit, match="has no evaluation rows"):
-        plot_curves.main(["--reference", str(reference), "--task", "Task", "--run", f"x={empty}"])
+        plot_curves.main(["--reference", str(reference), "--task", "Task", "--run", f"x={empty}", "--at", "0"])
     twice = tmp_path / "twice.csv"
     write_metrics(twice, [{"env_steps": s, "wall_time_s": t, "eval_return": -1.0, "train_return": 0.0}
                           for s, t in ((10, 1.0), (20, 2.0), (10, 1.0))])
     with pytest.raises(SystemExit, match=r"env_steps goes backwards \(two runs in one file\?\)"):
-        plot_curves.main(["--reference", str(reference), "--task", "Task", "--run", f"x={twice}"])
+        plot_curves.main(["--reference", str(reference), "--task", "Task", "--run", f"x={twice}", "--at", "0"])
+
+
+def test_the_scripts_task_names_find_the_reports_curve_and_a_run_of_another_task_is_noted(files, tmp_path, capsys):
+    reference, metrics = files
+    curve = json.loads(reference.read_text())["Task"]["FastTD3"]
+    playground = tmp_path / "playground.json"
+    playground.write_text(json.dumps({name: {"FastTD3": curve} for name in ("T1JoystickFlatTerrain",
+                                                                            "G1JoystickFlatTerrain")}))
+    (tmp_path / "config.yaml").write_text("env: G1JoystickFlatTerrain\nseed: 1\n")  # the run of metrics.csv
+    readings = plot_curves.main(["--reference", str(playground), "--task", "T1JoystickFlat", "--run",
+                                 f"ours={metrics}", "--at", "75"])
+    assert readings == {"report: FastTD3": [7.5], "ours": [8.0]}
+    out = capsys.readouterr().out
+    assert f"--task T1JoystickFlat: the report's curve of it in {playground} is T1JoystickFlatTerrain\n" in out
+    assert f"note: {metrics} is a run of G1JoystickFlatTerrain, not of T1JoystickFlatTerrain" in out
+    plot_curves.main(["--reference", str(playground), "--task", "G1JoystickFlat", "--run", f"ours={metrics}",
+                      "--at", "75"])
+    assert "note:" not in capsys.readouterr().out
+
+    humanoidbench = tmp_path / "humanoidbench.json"
+    humanoidbench.write_text(json.dumps({"h1hand_walk": curve, "h1hand_sit_simple": curve}))
+    (tmp_path / "config.yaml").write_text("env: HBLike-H1Walk-v0\n")
+    for task, name, noted in (("h1hand-sit_simple-v0", "h1hand_sit_simple", True),
+                              ("HBLike-H1Walk-v0", "h1hand_walk", False)):
+        plot_curves.main(["--reference", str(humanoidbench), "--task", task, "--run", f"ours={metrics}",
+                          "--at", "75"])
+        out = capsys.readouterr().out
+        assert f"--task {task}: the report's curve of it in {humanoidbench} is {name}" in out
+        assert ("HBLike's H1 has none, 19 actions" in out) == task.startswith("HBLike-")
+        assert (f"note: {metrics} is a run of HBLike-H1Walk-v0, not of {name}" in out) == noted
+    with pytest.raises(SystemExit, match=r"has no task 'HBLike-H1Run-v0'; it has h1hand_sit_simple, h1hand_walk"):
+        plot_curves.main(["--reference", str(humanoidbench), "--task", "HBLike-H1Run-v0", "--at", "0"])
 
 
 def test_a_row_cut_short_is_skipped_and_unreadable_files_are_named(files, tmp_path, capsys):
@@ -89,19 +121,21 @@ def test_a_row_cut_short_is_skipped_and_unreadable_files_are_named(files, tmp_pa
     for name, (content, message) in cases.items():
         (tmp_path / name).write_text(content)
         with pytest.raises(SystemExit, match=re.escape(message)):
-            plot_curves.main(["--reference", str(tmp_path / name), "--task", "Task"])
+            plot_curves.main(["--reference", str(tmp_path / name), "--task", "Task", "--at", "0"])
     with pytest.raises(SystemExit, match=re.escape("cannot read --reference")):
-        plot_curves.main(["--reference", str(tmp_path / "missing.json"), "--task", "Task"])
+        plot_curves.main(["--reference", str(tmp_path / "missing.json"), "--task", "Task", "--at", "0"])
     (tmp_path / "other.csv").write_text("step,return\n1,2\n")
     with pytest.raises(SystemExit, match=re.escape("lacks the columns env_steps, eval_return, wall_time_s")):
-        plot_curves.main(["--reference", str(reference), "--task", "Task", "--run", f"x={tmp_path / 'other.csv'}"])
+        plot_curves.main(["--reference", str(reference), "--task", "Task", "--run", f"x={tmp_path / 'other.csv'}",
+                          "--at", "0"])
 
 
 def test_repeated_labels_and_an_unwritable_image_are_refused_before_reading(files, tmp_path, capsys):
     reference, metrics = files
     (tmp_path / "plots.png").mkdir()  # a folder named like an image: savefig failed on it after all the reading
     for argv, message in (
-        (["--run", f"a={metrics}", "--run", f"a={metrics}"], "--run labels must differ"),
+        (["--run", f"a={metrics}", "--run", f"a={metrics}", "--at", "0"], "--run labels must differ"),
+        ([], "nothing to do: pass --at X [X ...] to read the curves off, --out FILE to plot them, or both"),
         (["--out", str(tmp_path / "plot.pngg")], "the file name must end in one of"),
         (["--out", str(tmp_path / "no" / "plot.png")], "is not a directory; create it or pass another --out"),
         (["--out", str(tmp_path / "plots.png")], f"--out {tmp_path / 'plots.png'} is a directory; pass a file name, "

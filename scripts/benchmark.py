@@ -6,14 +6,19 @@ For each num_envs it times (warm-up first, so every compile is outside the numbe
 repeats): the env step with random actions, bare physics (``mjx.step`` x substeps on the same
 model and batch; Playground tasks only), policy inference, replay insert, replay sample, critic
 update, actor update and whole iterations (env step + insert + num_updates critic updates + the
-actor updates; on CUDA also with a CUDA-graph step mark before every compiled call, and next to
-the sum of the pieces timed alone), with the task's hyperparameters from hparams.yaml (override
-them as with fast_td3.py, after ``--``). Torch-only pieces are timed with CUDA events; pieces that involve JAX
-with a host clock around a device synchronisation, because JAX runs on its own streams.
+actor updates; on CUDA also with a CUDA-graph step mark before every compiled call,
+``iteration_marked``), next to the sum of the pieces timed alone, with the task's hyperparameters
+from hparams.yaml (override them as with fast_td3.py, after ``--``). Torch-only pieces are timed
+with CUDA events; pieces that involve JAX with a host clock around a device synchronisation,
+because JAX runs on its own streams.
 
-Floors: arithmetic at the card's bf16 matmul rate measured here, memory traffic at the
-device-to-device copy bandwidth measured here, and the bare physics for the env step. It prints a
-table and writes JSON. On CPU, pass tiny sizes (as the test suite's smoke test does).
+Floors: arithmetic at the matmul rate measured here in the precision the updates run in (bf16
+under --amp, the default on CUDA; float32 otherwise), memory traffic at the device-to-device copy
+bandwidth measured here, and the bare physics for the env step. It prints a table and writes JSON.
+On CPU, pass tiny sizes, as the test suite's smoke test does:
+
+    python scripts/benchmark.py --env Pendulum-v1 --num-envs 2 --repeats 2 -- --device cpu \
+        --batch-size 16 --buffer-size 50 --actor-hidden-dims 8 --critic-hidden-dims 8 --num-atoms 5
 
 With ``--profile`` it then runs torch.profiler over a few critic updates, actor updates and whole
 iterations, each apart and called as they are timed, and reports per call the kernels (ops on
@@ -74,17 +79,18 @@ def time_torch(fn, device, repeats: int, warmup: int) -> float:
     return statistics.median(samples)
 
 
-def measure_ceilings(device: torch.device) -> dict[str, float]:
-    """bf16 matmul FLOP/s and copy bandwidth (bytes read + written per second) on this device."""
+def measure_ceilings(device: torch.device, dtype: torch.dtype) -> dict[str, float | str]:
+    """Matmul FLOP/s in ``dtype`` and copy bandwidth (bytes read + written per second) on this device."""
     n = 8192 if device.type == "cuda" else 512
-    a = torch.randn(n, n, device=device, dtype=torch.bfloat16)
-    b = torch.randn(n, n, device=device, dtype=torch.bfloat16)
+    a = torch.randn(n, n, device=device, dtype=dtype)
+    b = torch.randn(n, n, device=device, dtype=dtype)
     matmul = time_torch(lambda: a @ b, device, repeats=10, warmup=3)
     size = (1 << 28) if device.type == "cuda" else (1 << 22)  # 1 GiB / 16 MiB of float32
     src = torch.randn(size, device=device)
     dst = torch.empty_like(src)
     copy = time_torch(lambda: dst.copy_(src), device, repeats=10, warmup=3)
-    return {"bf16_flops": 2 * n**3 / matmul, "copy_bytes_per_s": 2 * src.numel() * 4 / copy}
+    return {"matmul_flops": 2 * n**3 / matmul, "matmul_dtype": str(dtype).removeprefix("torch."),
+            "copy_bytes_per_s": 2 * src.numel() * 4 / copy}
 
 
 def mlp_flops(widths: list[int]) -> int:
@@ -247,7 +253,8 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
     # As training runs it: one CUDA-graph step per critic update, the actor update and the next
     # policy call inside it. Then with a step of their own each, to see whether sharing one costs.
     results["iteration"] = time_host(lambda: iteration(False), device, repeats, warmup=3)
-    results["iteration_marked"] = time_host(lambda: iteration(True), device, repeats, warmup=3)
+    # (on CPU there is no step to mark: it would time the same iteration again)
+    results["iteration_marked"] = time_host(lambda: iteration(True), device, repeats, warmup=3) if on_cuda else None
     # what the iteration would cost if its pieces cost what they cost alone
     pieces_sum = (results["env_step"] + results["policy"] + results["replay_insert"]
                   + args.num_updates * (results["replay_sample"] + results["critic_update"])
@@ -261,7 +268,8 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
                     "iteration": profile_update(lambda: iteration(False), device, results["iteration"])}
 
     # --- floors ---
-    ceilings = measure_ceilings(device)
+    # the floors at the precision the updates run in: bf16 under autocast, float32 without
+    ceilings = measure_ceilings(device, torch.bfloat16 if agent.autocast["enabled"] else torch.float32)
     critic_widths = [envs.num_critic_obs + envs.num_actions, *args.critic_hidden_dims, args.num_atoms]
     actor_widths = [envs.num_obs, *args.actor_hidden_dims, envs.num_actions]
     critic_forward = 2 * mlp_flops(critic_widths)  # twin critics
@@ -273,7 +281,7 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
     transition_floats = 2 * (envs.num_obs + envs.num_critic_obs) + envs.num_actions + 3
     sample_bytes = 2 * args.batch_size * transition_floats * 4  # gather: read once, write once
     insert_bytes = 2 * args.num_envs * transition_floats * 4
-    flop_s, bytes_s = ceilings["bf16_flops"], ceilings["copy_bytes_per_s"]
+    flop_s, bytes_s = ceilings["matmul_flops"], ceilings["copy_bytes_per_s"]
     floors = {
         "env_step": results["bare_physics"],
         "policy": args.num_envs * actor_forward / flop_s,
@@ -284,7 +292,8 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
     }
     updates_floor = args.num_updates * floors["critic_update"] + actor_updates_per_iteration * floors["actor_update"]
     floors["iteration"] = (results["bare_physics"] or results["env_step"]) + updates_floor
-    floors["iteration_marked"] = floors["iteration"]
+    if on_cuda:
+        floors["iteration_marked"] = floors["iteration"]
     # The throughput issue's own yardstick: the iteration against the env step as measured (the
     # task's own work on top of physics included) plus the update floors; target <= 1.5.
     env_step_and_update_floors = results["env_step"] + updates_floor
@@ -300,15 +309,21 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
     }
 
 
+def number(value: float, decimals: int) -> str:
+    """``value`` with ``decimals`` decimals, or in exponent form where that would lose it or overflow
+    the column (the tiny CPU sizes give floors of nanoseconds and ratios of thousands)."""
+    return f"{value:.{decimals}f}" if 10**-decimals <= abs(value) < 1e4 else f"{value:.2e}"
+
+
 def table(report: dict) -> str:
     lines = [f"{report['env']}  num_envs={report['num_envs']}  batch={report['batch_size']}  on {report['card']}",
-             f"{'piece':<15}{'ms':>10}{'floor ms':>10}{'ratio':>8}"]
+             f"{'piece':<15}{'ms':>10}{'floor ms':>10}{'ratio':>10}"]
     for name, seconds in report["seconds"].items():
         if seconds is None:
             continue
         floor = report["floor_seconds"].get(name)
-        ratio = f"{seconds / floor:8.2f}" if floor else f"{'':>8}"
-        floor_ms = f"{floor * 1e3:10.3f}" if floor else f"{'':>10}"
+        ratio = f"{number(seconds / floor, 2):>10}" if floor else f"{'':>10}"
+        floor_ms = f"{number(floor * 1e3, 3):>10}" if floor else f"{'':>10}"
         lines.append(f"{name:<15}{seconds * 1e3:10.3f}{floor_ms}{ratio}")
     lines.append(f"sum of the iteration's pieces timed alone {report['pieces_sum_seconds'] * 1e3:.3f} ms")
     yardstick = report["env_step_and_update_floors_seconds"]
@@ -318,8 +333,8 @@ def table(report: dict) -> str:
                  f"iterations/s {report['iterations_per_s']:.1f} "
                  f"({report['training_env_steps_per_s']:,.0f} env-steps/s while training)")
     ceilings = report["ceilings"]
-    lines.append(f"ceilings: bf16 {ceilings['bf16_flops'] / 1e12:.0f} TFLOP/s, copy "
-                 f"{ceilings['copy_bytes_per_s'] / 1e9:.0f} GB/s")
+    lines.append(f"ceilings: {ceilings['matmul_dtype']} matmul {ceilings['matmul_flops'] / 1e12:.3g} TFLOP/s, "
+                 f"copy {ceilings['copy_bytes_per_s'] / 1e9:.3g} GB/s")
     return "\n".join(lines)
 
 

@@ -43,11 +43,13 @@ def test_benchmark_smoke_on_cpu(tmp_path):
     assert json.loads(out.read_text()) == reports
     report = reports[0]
     assert report["num_envs"] == 2 and report["card"] == "cpu"
-    pieces = ("env_step", "policy", "replay_insert", "replay_sample", "critic_update", "actor_update", "iteration",
-              "iteration_marked")
+    pieces = ("env_step", "policy", "replay_insert", "replay_sample", "critic_update", "actor_update", "iteration")
     seconds = report["seconds"]
     for piece in pieces:
         assert seconds[piece] > 0
+    # no CUDA-graph step to mark on CPU; and the floors are at float32, the precision CPU updates run in
+    assert seconds["iteration_marked"] is None and "iteration_marked" not in report["floor_seconds"]
+    assert report["ceilings"]["matmul_dtype"] == "float32"
     # 4 critic updates per iteration, an actor update after every 2nd
     assert report["pieces_sum_seconds"] == pytest.approx(pieces_alone(seconds, 4, 2))
     assert report["seconds"]["bare_physics"] is None  # not a Playground task
@@ -55,7 +57,7 @@ def test_benchmark_smoke_on_cpu(tmp_path):
     critic_forward = 2 * 2 * (4 * 8 + 8 * 5)
     actor_forward = 2 * (3 * 8 + 8 * 1)
     expected_flops = 16 * (actor_forward + 4 * critic_forward)
-    assert abs(report["floor_seconds"]["critic_update"] * report["ceilings"]["bf16_flops"] - expected_flops) < 1e-3
+    assert abs(report["floor_seconds"]["critic_update"] * report["ceilings"]["matmul_flops"] - expected_flops) < 1e-3
     assert report["iterations_per_s"] > 0
     # the throughput issue's yardstick: the env step as measured plus 4 critic and 2 actor update floors
     floors = report["floor_seconds"]
@@ -67,7 +69,9 @@ def test_benchmark_counts_actor_updates_across_iterations(tmp_path):
     # 2 critic updates per iteration, an actor update every 4th: one every other iteration, as
     # fast_td3.py runs them, so half an actor update per iteration (not 2 // 4 = 0)
     benchmark = load_benchmark()
-    report = benchmark.main(tiny_argv(tmp_path / "bench.json", num_updates=2, policy_frequency=4))[0]
+    # under --amp on the updates run in bf16 (CPU autocast), and the floors are at the bf16 matmul rate
+    report = benchmark.main(tiny_argv(tmp_path / "bench.json", num_updates=2, policy_frequency=4) + ["--amp", "on"])[0]
+    assert report["ceilings"]["matmul_dtype"] == "bfloat16"
     seconds, floors = report["seconds"], report["floor_seconds"]
     assert report["pieces_sum_seconds"] == pytest.approx(pieces_alone(seconds, 2, 0.5))
     assert report["env_step_and_update_floors_seconds"] == pytest.approx(
@@ -117,3 +121,9 @@ def test_bad_sizes_stop_before_timing_and_a_failing_size_keeps_the_ones_before(t
     assert stop.value.code == (f"benchmark.py: error: --num-envs 4: the replay buffer (4 envs x 50 steps) needs "
                                f"9.0 GiB; {out} holds the sizes before it")
     assert [report["num_envs"] for report in json.loads(out.read_text())] == [2]
+
+
+def test_table_figures_keep_their_digits_and_columns_at_any_size():
+    number = load_benchmark().number
+    assert [number(x, 3) for x in (0.61, 0.0001098, 4.2e-9)] == ["0.610", "1.10e-04", "4.20e-09"]
+    assert [number(x, 2) for x in (22.657, 9999.0, 109846.0)] == ["22.66", "9999.00", "1.10e+05"]

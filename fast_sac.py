@@ -58,6 +58,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 import yaml
+from tqdm import tqdm
 
 from envs import EnvError, auto_num_workers, check_env_options, make_env, resolve_env
 
@@ -1156,7 +1157,7 @@ def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
 
         imageio.mimwrite(path, frames, fps=fps, macro_block_size=1)
     except Exception as error:  # no imageio / ffmpeg: a notice, not a crash
-        print(f"video skipped: cannot write {path.name} ({error}); pip install 'imageio[ffmpeg]'")
+        tqdm.write(f"video skipped: cannot write {path.name} ({error}); pip install 'imageio[ffmpeg]'")
 
 
 @torch.no_grad()
@@ -1176,7 +1177,7 @@ def evaluate(agent: FastSAC, eval_envs, record: bool,
             try:
                 frames.append(eval_envs.render())
             except NotImplementedError as reason:
-                print(f"video skipped: {reason}")
+                tqdm.write(f"video skipped: {reason}")
                 record, frames = False, []
         actions = agent.act(agent.normalize(obs, critic_obs)[0])
         obs, _, dones, infos = eval_envs.step(actions)
@@ -1258,8 +1259,6 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
         yaml.safe_dump({k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(args).items()}, f)
     logger = MetricsLogger(run_dir, args, counters["iteration"] * args.num_envs if checkpoint is not None else None)
     print(f"{ALGORITHM}: {args.env} on {device}, {args.num_envs} envs, {total_iterations} iterations -> {run_dir}")
-
-    from tqdm import tqdm
 
     progress = tqdm(total=total_iterations * args.num_envs, initial=counters["iteration"] * args.num_envs,
                     unit="step", unit_scale=True, dynamic_ncols=True, mininterval=1.0)
@@ -1390,7 +1389,8 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
         if stop_signal:
             name = f"step_{counters['iteration'] * args.num_envs}.pt"
             checkpoint_now(name, on_stop=True)
-            print(f"stopped by {signal.Signals(stop_signal[0]).name}; continue with --resume "
+            # (tqdm.write: on a line of its own, not after the progress bar)
+            tqdm.write(f"stopped by {signal.Signals(stop_signal[0]).name}; continue with --resume "
                   f"{run_dir / 'checkpoints' / name}")
         else:
             # ended by --max-wall-time-s, a run is likely to go on under a larger budget (reproduce.py)

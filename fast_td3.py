@@ -47,6 +47,7 @@ import torch
 import torch.nn as nn
 import tyro
 import yaml
+from tqdm import tqdm
 
 from envs import EnvError, auto_num_workers, check_env_options, make_env, resolve_env
 
@@ -1047,7 +1048,7 @@ def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
 
         imageio.mimwrite(path, frames, fps=fps, macro_block_size=1)
     except Exception as error:  # no imageio / ffmpeg: a notice, not a crash
-        print(f"video skipped: cannot write {path.name} ({error}); pip install 'imageio[ffmpeg]'")
+        tqdm.write(f"video skipped: cannot write {path.name} ({error}); pip install 'imageio[ffmpeg]'")
 
 
 @torch.no_grad()
@@ -1067,7 +1068,7 @@ def evaluate(agent: FastTD3, eval_envs, record: bool,
             try:
                 frames.append(eval_envs.render())
             except NotImplementedError as reason:
-                print(f"video skipped: {reason}")
+                tqdm.write(f"video skipped: {reason}")
                 record, frames = False, []
         actions = agent.act(agent.normalize(obs, critic_obs)[0])
         obs, _, dones, infos = eval_envs.step(actions)
@@ -1153,8 +1154,6 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
         yaml.safe_dump({k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(args).items()}, f)
     logger = MetricsLogger(run_dir, args, counters["env_steps"] if checkpoint is not None else None)
     print(f"{ALGORITHM}: {args.env} on {device}, {args.num_envs} envs, {total_steps} env steps -> {run_dir}")
-
-    from tqdm import tqdm
 
     progress = tqdm(total=total_steps, initial=counters["env_steps"], unit="step", unit_scale=True,
                     dynamic_ncols=True, mininterval=1.0)
@@ -1292,7 +1291,8 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
         if stop_signal:
             name = f"step_{counters['env_steps']}.pt"
             checkpoint_now(name, on_stop=True)
-            print(f"stopped by {signal.Signals(stop_signal[0]).name}; continue with --resume "
+            # (tqdm.write: on a line of its own, not after the progress bar)
+            tqdm.write(f"stopped by {signal.Signals(stop_signal[0]).name}; continue with --resume "
                   f"{run_dir / 'checkpoints' / name}")
         else:
             # ended by --max-wall-time-s, a run is likely to go on under a larger budget (reproduce.py)

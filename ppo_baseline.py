@@ -62,6 +62,7 @@ import torch
 import torch.nn as nn
 import tyro
 import yaml
+from tqdm import tqdm
 
 from envs import EnvError, auto_num_workers, check_env_options, make_env, resolve_env
 
@@ -932,7 +933,7 @@ def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
 
         imageio.mimwrite(path, frames, fps=fps, macro_block_size=1)
     except Exception as error:  # no imageio / ffmpeg: a notice, not a crash
-        print(f"video skipped: cannot write {path.name} ({error}); pip install 'imageio[ffmpeg]'")
+        tqdm.write(f"video skipped: cannot write {path.name} ({error}); pip install 'imageio[ffmpeg]'")
 
 
 @torch.no_grad()
@@ -952,7 +953,7 @@ def evaluate(agent: PPO, policy, eval_envs, record: bool,
             try:
                 frames.append(eval_envs.render())
             except NotImplementedError as reason:
-                print(f"video skipped: {reason}")
+                tqdm.write(f"video skipped: {reason}")
                 record, frames = False, []
         actions = policy(agent.normalize(obs, critic_obs)[0]).clone()
         obs, _, dones, infos = eval_envs.step(actions)
@@ -1034,8 +1035,6 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     logger = MetricsLogger(run_dir, args, resume_env_steps)
     print(f"{ALGORITHM}: {args.env} on {device}, {args.num_envs} envs x {args.num_steps_per_env} steps, "
           f"{total_iterations} iterations -> {run_dir}")
-
-    from tqdm import tqdm
 
     progress = tqdm(total=total_iterations * steps_per_iteration, initial=counters["iteration"] * steps_per_iteration,
                     unit="step", unit_scale=True, dynamic_ncols=True, mininterval=1.0)
@@ -1166,7 +1165,8 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
         if stop_signal:
             name = f"step_{counters['iteration'] * steps_per_iteration}.pt"
             checkpoint_now(name)
-            print(f"stopped by {signal.Signals(stop_signal[0]).name}; continue with --resume "
+            # (tqdm.write: on a line of its own, not after the progress bar)
+            tqdm.write(f"stopped by {signal.Signals(stop_signal[0]).name}; continue with --resume "
                   f"{run_dir / 'checkpoints' / name}")
         else:
             checkpoint_now("final.pt")

@@ -216,7 +216,13 @@ class ConfigError(ValueError):
 
 
 class NothingToTrain(ConfigError):
-    """A finished run resumed without more steps or time; the message names the flag to raise."""
+    """A finished run resumed without more steps or time; the message names the flag to raise, and
+    ``flag`` is that flag (``--total-steps`` or ``--max-wall-time-s``), for callers that set it
+    themselves (scripts/reproduce.py)."""
+
+    def __init__(self, message: str, flag: str):
+        super().__init__(message)
+        self.flag = flag
 
 
 def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
@@ -427,6 +433,8 @@ def load_checkpoint(path: str | Path) -> dict:
     # otherwise fail deep in train(), after the envs have started
     layout = {"config": dict, "agent": dict, "counters": dict, "rng": dict}
     broken = [key for key, kind in layout.items() if not isinstance(checkpoint.get(key), kind)]
+    if not broken and not isinstance(checkpoint["counters"].get("iteration"), int):
+        broken = ["counters.iteration"]
     if broken:
         raise ConfigError(f"{path} is not a complete fast_sac.py checkpoint (no {', '.join(broken)}); "
                           "pass a file from <run>/checkpoints/")
@@ -501,11 +509,11 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
             raise NothingToTrain(f"nothing to train: {args.resume} is at iteration {iteration} "
                               f"({iteration * per_iteration} env steps) and --total-steps is {args.total_steps}; "
                               "pass a --total-steps of at least "
-                              f"{(iteration + 1) * per_iteration} (one more iteration) to continue")
+                              f"{(iteration + 1) * per_iteration} (one more iteration) to continue", "--total-steps")
         if args.max_wall_time_s and counters["wall_time_s"] >= args.max_wall_time_s:
-            raise NothingToTrain(f"nothing to train: {args.resume} has trained for {counters['wall_time_s']:.1f} s and "
+            raise NothingToTrain(f"nothing to train: {args.resume} has trained for {counters['wall_time_s']:.4g} s and "
                               f"--max-wall-time-s is {args.max_wall_time_s:g}; pass a larger --max-wall-time-s "
-                              "(or 0: no limit) to continue")
+                              "(or 0: no limit) to continue", "--max-wall-time-s")
     return args, checkpoint
 
 
@@ -1223,6 +1231,8 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
         try:  # shapes and contents only meet the agent here (load_checkpoint checked the layout)
             agent.load_full_state(checkpoint["agent"])
             restore_rng(checkpoint["rng"])
+        except torch.OutOfMemoryError:  # a RuntimeError too, but not a checkpoint that does not fit
+            raise
         except (KeyError, RuntimeError, TypeError, ValueError) as error:
             raise ConfigError(f"checkpoint {args.resume} does not load into {args.env}'s agent "
                               f"({' '.join(str(error).split())}); resume a checkpoint fast_sac.py wrote for "

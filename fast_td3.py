@@ -202,7 +202,13 @@ class ConfigError(ValueError):
 
 
 class NothingToTrain(ConfigError):
-    """A finished run resumed without more steps or time; the message names the flag to raise."""
+    """A finished run resumed without more steps or time; the message names the flag to raise, and
+    ``flag`` is that flag (``--total-steps`` or ``--max-wall-time-s``), for callers that set it
+    themselves (scripts/reproduce.py)."""
+
+    def __init__(self, message: str, flag: str):
+        super().__init__(message)
+        self.flag = flag
 
 
 def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
@@ -477,11 +483,12 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
         if args.total_steps - counters["env_steps"] < args.num_envs:
             raise NothingToTrain(f"nothing to train: {args.resume} is at {counters['env_steps']} env steps and "
                               f"--total-steps is {args.total_steps}; pass a --total-steps of at least "
-                              f"{counters['env_steps'] + args.num_envs} (one more iteration) to continue")
+                              f"{counters['env_steps'] + args.num_envs} (one more iteration) to continue",
+                                 "--total-steps")
         if args.max_wall_time_s and counters["wall_time_s"] >= args.max_wall_time_s:
-            raise NothingToTrain(f"nothing to train: {args.resume} has trained for {counters['wall_time_s']:.1f} s and "
+            raise NothingToTrain(f"nothing to train: {args.resume} has trained for {counters['wall_time_s']:.4g} s and "
                               f"--max-wall-time-s is {args.max_wall_time_s:g}; pass a larger --max-wall-time-s "
-                              "(or 0: no limit) to continue")
+                              "(or 0: no limit) to continue", "--max-wall-time-s")
     return args, checkpoint
 
 
@@ -1118,6 +1125,8 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
         try:  # shapes and contents only meet the agent here (load_checkpoint checked the layout)
             agent.load_full_state(checkpoint["agent"])
             restore_rng(checkpoint["rng"])
+        except torch.OutOfMemoryError:  # a RuntimeError too, but not a checkpoint that does not fit
+            raise
         except (KeyError, RuntimeError, TypeError, ValueError) as error:
             raise ConfigError(f"checkpoint {args.resume} does not load into {args.env}'s agent "
                               f"({' '.join(str(error).split())}); resume a checkpoint fast_td3.py wrote for "

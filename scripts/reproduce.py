@@ -182,8 +182,15 @@ def main(argv: list[str] | None = None) -> int:
         try:
             module.parse_args(flags)
         except (module.ConfigError, EnvError) as error:
-            if isinstance(error, module.NothingToTrain) and isinstance(command, str):
-                continue  # a finished run, resumed as it is: skipped below
+            if isinstance(error, module.NothingToTrain):
+                if isinstance(command, list):  # a resume the script finds nothing to train in: done too,
+                    # in this script's flags (the --max-wall-time-s the script names is --budget-s here)
+                    final = run_dir / "checkpoints" / "final.pt"
+                    commands[script] = (
+                        f"is done ({final}): it has trained past --budget-s {args.budget_s:g} s already; pass a "
+                        "larger --budget-s for more" if error.flag == "--max-wall-time-s" else
+                        f"is done ({final}): it reached its --total-steps; pass -- --total-steps N for more")
+                continue  # a finished run: skipped below
             print(f"reproduce: {script}.py: error: {error}", file=sys.stderr)
             return 2
         except SystemExit as stop:  # an unknown or malformed flag, reported by the script's parser

@@ -441,7 +441,7 @@ def test_resume_refuses_a_different_env_or_architecture(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["final.pt"]
 
 
-def test_incomplete_or_misfitting_checkpoint_is_refused_and_left_alone(tmp_path, capsys):
+def test_incomplete_or_misfitting_checkpoint_is_refused_and_left_alone(tmp_path, capsys, monkeypatch):
     args = small_args()
     misfit = tmp_path / "misfit.pt"
     # networks for a 4-dimensional observation (Pendulum's has 3): only the agent built for the env finds it
@@ -454,11 +454,27 @@ def test_incomplete_or_misfitting_checkpoint_is_refused_and_left_alone(tmp_path,
     text = run_bad(["--resume", str(incomplete), "--out", str(out)], capsys)
     assert text == (f"fast_sac.py: error: {incomplete} is not a complete fast_sac.py checkpoint (no agent); "
                     "pass a file from <run>/checkpoints/")
+    # the layout, down to the counter a resume of final.pt reads first (it gave KeyError: 'iteration')
+    no_iteration = torch.load(misfit, weights_only=False)
+    del no_iteration["counters"]["iteration"]
+    final = tmp_path / "final.pt"
+    torch.save(no_iteration, final)
+    text = run_bad(["--resume", str(final), "--out", str(out)], capsys)
+    assert text == (f"fast_sac.py: error: {final} is not a complete fast_sac.py checkpoint (no counters.iteration); "
+                    "pass a file from <run>/checkpoints/")
     text = run_bad(["--resume", str(misfit), "--out", str(out), "--num-eval-envs", "2"], capsys)
     assert text.startswith(f"fast_sac.py: error: checkpoint {misfit} does not load into Pendulum-v1's agent "
                            "(Error(s) in loading state_dict for FastSAC: size mismatch for ")
     assert text.endswith("); resume a checkpoint fast_sac.py wrote for this env, or start a new run")
-    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["incomplete.pt", "misfit.pt"]
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["final.pt", "incomplete.pt", "misfit.pt"]
+
+    def out_of_memory(agent, state):
+        raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
+
+    # out of memory while loading is a RuntimeError too, but not a checkpoint that does not fit: it propagates
+    monkeypatch.setattr(fast_sac.FastSAC, "load_full_state", out_of_memory)
+    with pytest.raises(torch.OutOfMemoryError, match="CUDA out of memory"):
+        fast_sac.main(["--resume", str(misfit), "--out", str(out), "--num-eval-envs", "2"])
 
 
 def test_unknown_env_and_missing_env(tmp_path, capsys):

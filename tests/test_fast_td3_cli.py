@@ -155,7 +155,7 @@ def test_corrupt_checkpoint_is_refused_and_left_alone(tmp_path, capsys):
                     f"resume it with python ppo_baseline.py --resume {other}")
 
 
-def test_incomplete_or_misfitting_checkpoint_is_refused_and_left_alone(tmp_path, capsys):
+def test_incomplete_or_misfitting_checkpoint_is_refused_and_left_alone(tmp_path, capsys, monkeypatch):
     out = tmp_path / "run"
     fast_td3.main(["--env", "Pendulum-v1", "--total-steps", "100", "--out", str(out), "--save-buffer", "never", *TINY])
     saved = torch.load(out / "checkpoints" / "final.pt", weights_only=False)
@@ -182,6 +182,14 @@ def test_incomplete_or_misfitting_checkpoint_is_refused_and_left_alone(tmp_path,
                            f"(Error(s) in loading state_dict for FastTD3: size mismatch for {bad_key}: ")
     assert text.endswith("); resume a checkpoint fast_td3.py wrote for this env, or start a new run")
     assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
+
+    def out_of_memory(agent, state):
+        raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
+
+    # out of memory while loading is a RuntimeError too, but not a checkpoint that does not fit: it propagates
+    monkeypatch.setattr(fast_td3.FastTD3, "load_full_state", out_of_memory)
+    with pytest.raises(torch.OutOfMemoryError, match="CUDA out of memory"):
+        fast_td3.main(["--resume", str(misfit)])
 
 
 def test_resume_refuses_a_different_architecture_and_accepts_more_envs(tmp_path, capsys):

@@ -437,7 +437,7 @@ def test_bad_checkpoints_and_changed_architecture_are_refused(tmp_path, capsys):
     assert sorted(p.name for p in run_dir.rglob("*")) == ["checkpoints", "final.pt"]
 
 
-def test_incomplete_or_misfitting_checkpoint_is_refused_and_left_alone(tmp_path, capsys):
+def test_incomplete_or_misfitting_checkpoint_is_refused_and_left_alone(tmp_path, capsys, monkeypatch):
     config = check_types({**load_layers("Pendulum-v1", "gymnasium"), "env": "Pendulum-v1"}, "hparams.yaml")
     config.update(actor_hidden_dims=(16,), critic_hidden_dims=(16,), device="cpu", num_envs=2, num_eval_envs=1)
     args = ppo_baseline.Args(**config)
@@ -451,11 +451,27 @@ def test_incomplete_or_misfitting_checkpoint_is_refused_and_left_alone(tmp_path,
     text = run_bad(["--resume", str(incomplete), "--out", str(out)], capsys)
     assert text == (f"ppo_baseline.py: error: {incomplete} is not a complete ppo_baseline.py checkpoint (no rng); "
                     "pass a file from <run>/checkpoints/")
+    # the layout, down to the counter a resume of final.pt reads first (it gave KeyError: 'iteration')
+    no_iteration = torch.load(misfit, weights_only=False)
+    del no_iteration["counters"]["iteration"]
+    final = tmp_path / "final.pt"
+    torch.save(no_iteration, final)
+    text = run_bad(["--resume", str(final), "--out", str(out)], capsys)
+    assert text == (f"ppo_baseline.py: error: {final} is not a complete ppo_baseline.py checkpoint "
+                    "(no counters.iteration); pass a file from <run>/checkpoints/")
     text = run_bad(["--resume", str(misfit), "--out", str(out)], capsys)
     assert text.startswith(f"ppo_baseline.py: error: checkpoint {misfit} does not load into Pendulum-v1's agent "
                            "(Error(s) in loading state_dict for PPO: size mismatch for ")
     assert text.endswith("); resume a checkpoint ppo_baseline.py wrote for this env, or start a new run")
-    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["incomplete.pt", "misfit.pt"]
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["final.pt", "incomplete.pt", "misfit.pt"]
+
+    def out_of_memory(agent, state):
+        raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
+
+    # out of memory while loading is a RuntimeError too, but not a checkpoint that does not fit: it propagates
+    monkeypatch.setattr(ppo_baseline.PPO, "load_full_state", out_of_memory)
+    with pytest.raises(torch.OutOfMemoryError, match="CUDA out of memory"):
+        ppo_baseline.main(["--resume", str(misfit), "--out", str(out)])
 
 
 def test_env_that_cannot_be_built_stops_before_anything_is_written(tmp_path, capsys, monkeypatch):

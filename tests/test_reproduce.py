@@ -189,3 +189,27 @@ def test_a_resumed_run_gets_the_flags_too_and_must_be_of_the_env(tmp_path, capsy
                                "another --out, or --env Pendulum-v1 to continue it")
     assert reproduce.main(["--env", "Pendulum-v1", *base, "--", *COMMON, "--total-steps", "12"]) == 0
     assert torch.load(final, weights_only=False)["counters"]["env_steps"] == 12
+
+
+def test_a_resume_the_script_finds_nothing_to_train_in_is_done_in_reproduces_flags(tmp_path, capsys):
+    """A final.pt that met --total-steps and its budget at once, or went past a budget it is now given,
+    made reproduce stop with the script's NothingToTrain (naming --max-wall-time-s, which reproduce
+    sets itself), and later scripts never ran."""
+    out = tmp_path / "repro"
+    final = out / "fast_td3" / "checkpoints" / "final.pt"
+    base = ["--env", "Pendulum-v1", "--out", str(out), "--scripts", "fast_td3"]
+    assert reproduce.main([*base, "--budget-s", "60", "--", *COMMON, "--total-steps", "2"]) == 0
+    # as if its one iteration had taken 61 s: past its 60 s budget as it reached --total-steps
+    checkpoint = torch.load(final, weights_only=False)
+    checkpoint["counters"]["wall_time_s"] = 61.0
+    torch.save(checkpoint, final)
+    before = final.read_bytes()
+    capsys.readouterr()
+    assert reproduce.main([*base, "--budget-s", "100", "--", *COMMON, "--total-steps", "2"]) == 0
+    assert (f"reproduce: fast_td3 is done ({final}): it reached its --total-steps; pass -- --total-steps N for "
+            "more") in capsys.readouterr().out
+    # a budget above the run's own but below what it trained: nothing left under it either
+    assert reproduce.main([*base, "--budget-s", "60.5", "--", *COMMON, "--total-steps", "1000"]) == 0
+    assert (f"reproduce: fast_td3 is done ({final}): it has trained past --budget-s 60.5 s already; pass a larger "
+            "--budget-s for more") in capsys.readouterr().out
+    assert final.read_bytes() == before

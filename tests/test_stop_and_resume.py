@@ -255,7 +255,7 @@ def test_max_wall_time_stops_with_a_final_evaluation(tmp_path, module, tiny, per
     with pytest.raises(SystemExit) as stop:
         module.main(["--resume", str(final_pt)])
     assert stop.value.code.endswith(
-        f"error: nothing to train: {final_pt} has trained for {final['wall_time_s']:.1f} s and --max-wall-time-s "
+        f"error: nothing to train: {final_pt} has trained for {final['wall_time_s']:.4g} s and --max-wall-time-s "
         "is 4; pass a larger --max-wall-time-s (or 0: no limit) to continue")
     assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
 

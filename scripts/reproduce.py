@@ -135,13 +135,16 @@ def main(argv: list[str] | None = None) -> int:
     argv = argv[:argv.index("--")] if "--" in argv else argv
     parser = argparse.ArgumentParser(prog="reproduce.py", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", required=True)
+    parser.add_argument("--env", required=True, help="the task, as the scripts take it (T1JoystickFlat, ...)")
     parser.add_argument("--budget-s", type=float, required=True, help="wall_time_s budget of every script")
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--scripts", nargs="+", choices=SCRIPTS, default=["fast_td3", "ppo_baseline"])
+    parser.add_argument("--out", type=Path, required=True, help="one run directory per script goes in here")
+    parser.add_argument("--scripts", nargs="+", choices=SCRIPTS, default=["fast_td3", "ppo_baseline"],
+                        help="the scripts to run, one after the other (default: fast_td3 ppo_baseline)")
     parser.add_argument("--reference", type=Path, default=None, help="one of the report's paper_curves/*.json")
-    parser.add_argument("--task", default=None, help="the task's name in --reference (default: --env's canonical name)")
-    parser.add_argument("--at", type=float, nargs="*", default=None, help="times to read the curves off at")
+    parser.add_argument("--task", default=None,
+                        help="the task's name in --reference (default: --env, read as plot_curves.py --task reads it)")
+    parser.add_argument("--at", type=float, nargs="*", default=None,
+                        help="times to read the curves off at (default: half the budget and the budget)")
     args = parser.parse_args(argv)
     if not (math.isfinite(args.budget_s) and args.budget_s > 0):
         parser.error(f"--budget-s must be a positive number of seconds, got {args.budget_s:g}")

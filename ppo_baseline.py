@@ -327,7 +327,9 @@ def validate(args: Args) -> None:
         (0.0 < args.gamma <= 1.0, f"--gamma must be in (0, 1], got {args.gamma}"),
         (0.0 <= args.gae_lambda <= 1.0, f"--gae-lambda must be in [0, 1], got {args.gae_lambda}"),
         (args.learning_rate > 0, f"--learning-rate must be positive, got {args.learning_rate}"),
-        (0.0 < args.min_lr <= args.max_lr, f"need 0 < --min-lr ({args.min_lr}) <= --max-lr ({args.max_lr})"),
+        # the bounds of the adaptive schedule only (the fixed and linear ones never read them)
+        (args.schedule != "adaptive" or 0.0 < args.min_lr <= args.max_lr,
+         f"need 0 < --min-lr ({args.min_lr}) <= --max-lr ({args.max_lr}) for the adaptive schedule"),
         (args.schedule != "adaptive" or args.min_lr <= args.learning_rate <= args.max_lr,
          f"--learning-rate {args.learning_rate} must lie in [--min-lr, --max-lr] = [{args.min_lr}, {args.max_lr}] "
          "for the adaptive schedule"),

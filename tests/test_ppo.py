@@ -341,6 +341,13 @@ def run_bad(argv, capsys):
     return code if isinstance(code, str) else captured.err
 
 
+def test_the_adaptive_schedules_bounds_are_not_asked_of_the_others():
+    for schedule in ("fixed", "linear"):  # neither reads them: a --min-lr 0 left from a sweep is no error
+        args, _ = ppo_baseline.parse_args(["--env", "Pendulum-v1", "--schedule", schedule, "--min-lr", "0",
+                                           "--max-lr", "1e-6"])
+        assert (args.schedule, args.min_lr, args.max_lr) == (schedule, 0.0, 1e-6)
+
+
 @pytest.mark.parametrize(
     "extra,message",
     [
@@ -356,6 +363,8 @@ def run_bad(argv, capsys):
         (["--episode-length", "0"], "--episode-length must be positive (or unset for the task's own), got 0"),
         (["--schedule", "adaptive", "--learning-rate", "0.1"],
          "--learning-rate 0.1 must lie in [--min-lr, --max-lr] = [1e-05, 0.01] for the adaptive schedule"),
+        (["--schedule", "adaptive", "--min-lr", "0"], "need 0 < --min-lr (0.0) <= --max-lr (0.01) for the adaptive "
+                                                     "schedule"),
         (["--eval-interval", "5000", "--render-interval", "3000"],
          "--render-interval 3000 must be a multiple of --eval-interval 5000: videos are recorded at evaluations"),
         (["--gae-lambda", "1.5"], "--gae-lambda must be in [0, 1], got 1.5"),

@@ -20,17 +20,21 @@ export CORES_A CORES_B MAXT MAXT_HB T1_EVAL PPO_EVAL T1_ENV HB_ENV HB_WORKERS T1
 
 if [ "$1" = --drive ]; then  # the runs themselves (started below under setsid)
   source "${GPU_ENV:-scripts/gpu_host_env.sh}" || { echo "setup failed" > $STATE/done; exit 1; }
+  # --save-buffer never: the runs end on --max-wall-time-s, short of --total-steps, where the
+  # default (on_stop) writes each replay buffer beside final.pt (~16 GB and 20-40 s for the two);
+  # nothing here is resumed on another machine (a new one starts bare), so that time is wasted.
   start() {  # name cores command...
     local name=$1 cores=$2; shift 2
     ( taskset -c "$cores" "$@" > $STATE/$name.log 2>&1; echo $? > $STATE/$name.rc ) &
   }
   start t1_td3 "${CORES_A:-0-7}" python3 fast_td3.py --env "${T1_ENV:-T1JoystickFlat}" --out $RUNS/t1_td3 \
     --max-wall-time-s "${MAXT:-620}" --eval-interval "${T1_EVAL:-2000}" --log-interval 250 \
-    --save-interval 2000 $T1_EXTRA
+    --save-interval 2000 --save-buffer never $T1_EXTRA
   start ppo "${CORES_A:-0-7}" python3 ppo_baseline.py --env "${T1_ENV:-T1JoystickFlat}" --out $RUNS/ppo \
     --max-wall-time-s "${MAXT:-620}" --eval-interval "${PPO_EVAL:-90}" $PPO_EXTRA
   start hb_td3 "${CORES_B:-8-15}" python3 fast_td3.py --env "${HB_ENV:-HBLike-H1Walk-v0}" \
-    --num-workers "${HB_WORKERS:-8}" --out $RUNS/hb_td3 --max-wall-time-s "${MAXT_HB:-610}" $HB_EXTRA
+    --num-workers "${HB_WORKERS:-8}" --out $RUNS/hb_td3 --max-wall-time-s "${MAXT_HB:-610}" \
+    --save-buffer never $HB_EXTRA
   wait
   echo finished > $STATE/done
   exit 0

@@ -482,13 +482,13 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
         counters = {"wall_time_s": 0.0, **checkpoint["counters"]}
         if args.total_steps - counters["env_steps"] < args.num_envs:
             raise NothingToTrain(f"nothing to train: {args.resume} is at {counters['env_steps']} env steps and "
-                              f"--total-steps is {args.total_steps}; pass a --total-steps of at least "
-                              f"{counters['env_steps'] + args.num_envs} (one more iteration) to continue",
+                                 f"--total-steps is {args.total_steps}; pass a --total-steps of at least "
+                                 f"{counters['env_steps'] + args.num_envs} (one more iteration) to continue",
                                  "--total-steps")
         if args.max_wall_time_s and counters["wall_time_s"] >= args.max_wall_time_s:
             raise NothingToTrain(f"nothing to train: {args.resume} has trained for {counters['wall_time_s']:.4g} s and "
-                              f"--max-wall-time-s is {args.max_wall_time_s:g}; pass a larger --max-wall-time-s "
-                              "(or 0: no limit) to continue", "--max-wall-time-s")
+                                 f"--max-wall-time-s is {args.max_wall_time_s:g}; pass a larger --max-wall-time-s "
+                                 "(or 0: no limit) to continue", "--max-wall-time-s")
     return args, checkpoint
 
 

@@ -467,13 +467,13 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
         per_iteration, iteration = args.num_envs * args.num_steps_per_env, counters["iteration"]
         if max(1, args.total_steps // per_iteration) <= iteration:
             raise NothingToTrain(f"nothing to train: {args.resume} is at iteration {iteration} "
-                              f"({iteration * per_iteration} env steps) and --total-steps is {args.total_steps}; "
-                              "pass a --total-steps of at least "
-                              f"{(iteration + 1) * per_iteration} (one more iteration) to continue", "--total-steps")
+                                 f"({iteration * per_iteration} env steps) and --total-steps is {args.total_steps}; "
+                                 "pass a --total-steps of at least "
+                                 f"{(iteration + 1) * per_iteration} (one more iteration) to continue", "--total-steps")
         if args.max_wall_time_s and counters["wall_time_s"] >= args.max_wall_time_s:
             raise NothingToTrain(f"nothing to train: {args.resume} has trained for {counters['wall_time_s']:.4g} s and "
-                              f"--max-wall-time-s is {args.max_wall_time_s:g}; pass a larger --max-wall-time-s "
-                              "(or 0: no limit) to continue", "--max-wall-time-s")
+                                 f"--max-wall-time-s is {args.max_wall_time_s:g}; pass a larger --max-wall-time-s "
+                                 "(or 0: no limit) to continue", "--max-wall-time-s")
     return args, checkpoint
 
 

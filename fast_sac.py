@@ -395,11 +395,11 @@ def validate(args: Args) -> None:
 
 
 # What the networks' shapes and inputs depend on (obs_normalization: they learnt on normalised
-# observations), actor_init_scale, which only a new run's first weights use, and num_envs, which
-# turns the iteration counter into env steps (step_<env steps>.pt, metrics.csv): a resumed run
-# must keep them.
+# observations; reward_normalization: the critics learnt returns on that scale), actor_init_scale,
+# which only a new run's first weights use, and num_envs, which turns the iteration counter into
+# env steps (step_<env steps>.pt, metrics.csv): a resumed run must keep them.
 FIXED_ON_RESUME = ("env", "num_envs", "actor_hidden_dims", "critic_hidden_dims", "num_atoms", "v_min", "v_max",
-                   "obs_normalization", "actor_init_scale")
+                   "obs_normalization", "reward_normalization", "actor_init_scale")
 
 
 def checkpoint_writer(run_dir: Path) -> str | None:
@@ -920,10 +920,12 @@ class FastSAC(nn.Module):
             next_actions, next_log_pi = self.actor.sample(next_obs)
             next_probs = torch.softmax(self.target_critic(next_critic_obs, next_actions).float(), dim=-1)
             if args.use_cdq:
-                # the entropy term is the same for both critics, so it does not change which is lower
-                next_values = (next_probs * self.target_critic.support).sum(-1)  # [2, batch]
-                first_is_lower = (next_values[0] < next_values[1]).unsqueeze(-1)
-                next_probs = torch.where(first_is_lower, next_probs[0], next_probs[1])
+                # per sample, the distribution of the target critic with the lowest expected value
+                # (of any number of critics: update_actor's min is over all of them too); the entropy
+                # term is the same for every critic, so it does not change which is lowest
+                next_values = (next_probs * self.target_critic.support).sum(-1)  # [critics, batch]
+                lowest = next_values.argmin(0)  # [batch]
+                next_probs = next_probs[lowest, torch.arange(lowest.shape[0], device=lowest.device)]
             # Without CDQ each critic learns from its own target critic's distribution, as the FastTD3
             # report's code does for TD3 (its no-CDQ tasks, LeapCube*, were tuned that way):
             # next_probs stays [2, batch, atoms], and the loss below pairs target i with critic i.
@@ -1028,8 +1030,9 @@ class FastSAC(nn.Module):
                     group["weight_decay"] = self.args.weight_decay
 
 
-# Update metrics, each a column of metrics.csv from the first row on (NaN until it exists):
-# the columns are fixed by the first row, which may come before the first update.
+# Update metrics, each a column of metrics.csv from the first row on (NaN until it exists), so
+# that the columns keep one order (a key an update returns beside these gets a column when first
+# logged).
 UPDATE_METRICS = ("critic_loss", "q_mean", "critic_grad_norm", "actor_loss", "actor_grad_norm", "entropy",
                   "alpha", "alpha_loss")
 
@@ -1048,7 +1051,8 @@ def _is_number(text: str) -> bool:
 
 
 class MetricsLogger:
-    """One row per log call to metrics.csv (columns fixed by the first row), TensorBoard, wandb."""
+    """One row per log call to metrics.csv (a column per key logged, in the order first seen),
+    TensorBoard, wandb."""
 
     def __init__(self, run_dir: Path, args: Args, resume_env_steps: int | None = None):
         """A resumed run (``resume_env_steps``: its checkpoint's step) appends under the existing
@@ -1087,12 +1091,21 @@ class MetricsLogger:
             self.wandb = wandb.init(project=args.wandb_project, config=dataclasses.asdict(args), dir=str(run_dir))
 
     def log(self, row: dict[str, float]) -> None:
-        if self.columns is None:
-            self.columns = list(row)
-            with open(self.csv_path, "w", newline="") as f:
-                csv.writer(f).writerow(self.columns)
+        new_keys = [key for key in row if key not in (self.columns or ())]
+        if new_keys:
+            # the first row, or a key first logged now (a metric an edited update returns, a resumed
+            # run of an older version): the header widens, and earlier rows read blank under it
+            rows = []
+            if self.columns is not None:
+                with open(self.csv_path, newline="") as f:
+                    rows = list(csv.reader(f))[1:]
+            self.columns = [*(self.columns or ()), *new_keys]
+            partial = self.csv_path.with_suffix(".csv.tmp")
+            with open(partial, "w", newline="") as f:
+                csv.writer(f).writerows([self.columns, *rows])
+            os.replace(partial, self.csv_path)
         with open(self.csv_path, "a", newline="") as f:
-            csv.DictWriter(f, self.columns, extrasaction="ignore").writerow(row)
+            csv.DictWriter(f, self.columns).writerow(row)
         for key, value in row.items():
             if key != "env_steps" and isinstance(value, (int, float)) and math.isfinite(value):
                 self.tensorboard.add_scalar(key, value, row["env_steps"])
@@ -1382,7 +1395,7 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
                     "train_length": episode_length_sum.item() / count if count else float("nan"),
                     "eval_return": last_eval[0],
                     "eval_length": last_eval[1],
-                    **{k: update_metrics[k].item() if k in update_metrics else float("nan") for k in UPDATE_METRICS},
+                    **dict.fromkeys(UPDATE_METRICS, float("nan")), **{k: v.item() for k, v in update_metrics.items()},
                     "critic_lr": agent.critic_optimizer.param_groups[0]["lr"].item(),
                     "actor_lr": agent.actor_optimizer.param_groups[0]["lr"].item(),
                     **{f"env/{k}": v.float().mean().item() for k, v in infos["log"].items()},
@@ -1395,13 +1408,16 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
             counters["wall_time_s"] += time.perf_counter() - iteration_start - eval_time
             # a stop signal's own checkpoint (below) is this one: written once, with its buffer
             if args.save_interval and iteration % args.save_interval == 0 and not (done_training or stop_signal):
+                save_start = time.perf_counter()
                 checkpoint_now(f"step_{iteration * args.num_envs}.pt")
+                # env_steps_per_s leaves the write out, as wall_time_s does
+                interval_start += time.perf_counter() - save_start
         if stop_signal:
             name = f"step_{counters['iteration'] * args.num_envs}.pt"
             checkpoint_now(name, on_stop=True)
             # (tqdm.write: on a line of its own, not after the progress bar)
             tqdm.write(f"stopped by {signal.Signals(stop_signal[0]).name}; continue with --resume "
-                  f"{run_dir / 'checkpoints' / name}")
+                       f"{run_dir / 'checkpoints' / name}")
         else:
             # ended by --max-wall-time-s, a run is likely to go on under a larger budget (reproduce.py)
             checkpoint_now("final.pt", on_stop=counters["iteration"] < total_iterations)

@@ -184,8 +184,9 @@ class Args:
     """upper end of the per-env exploration noise scale"""
     policy_noise: float
     """std of the target policy smoothing noise. Under bf16 (--amp) actions with |a| in [0.25, 1) move
-    in steps of 2**-9 to 2**-8, so most noise below ~0.004 rounds away there; the report's code, whose
-    default 0.001 hparams.yaml keeps, does the same"""
+    in steps of 2**-9 to 2**-8, and noise below half a step (~0.001-0.002) rounds away there: at std
+    0.001 about 67-95% of such actions stay unchanged. The report's code, whose default 0.001
+    hparams.yaml keeps, does the same"""
     noise_clip: float
     """target policy smoothing noise is clipped to +-noise_clip"""
     use_target_actor: bool
@@ -378,10 +379,10 @@ def validate(args: Args) -> None:
 
 
 # What the networks' shapes and inputs depend on (obs_normalization: they learnt on normalised
-# observations), and actor_init_scale, which only a new run's first weights use: a resumed run
-# must keep them.
+# observations; reward_normalization: the critics learnt returns on that scale), and
+# actor_init_scale, which only a new run's first weights use: a resumed run must keep them.
 FIXED_ON_RESUME = ("env", "actor_hidden_dims", "critic_hidden_dims", "num_atoms", "v_min", "v_max",
-                   "obs_normalization", "actor_init_scale")
+                   "obs_normalization", "reward_normalization", "actor_init_scale")
 
 
 def checkpoint_writer(run_dir: Path) -> str | None:
@@ -840,9 +841,11 @@ class FastTD3(nn.Module):
             next_actions = (next_actions + smoothing).clamp(-1.0, 1.0)
             next_probs = torch.softmax(self.target_critic(next_critic_obs, next_actions).float(), dim=-1)
             if args.use_cdq:
-                next_values = (next_probs * self.target_critic.support).sum(-1)  # [2, batch]
-                first_is_lower = (next_values[0] < next_values[1]).unsqueeze(-1)
-                next_probs = torch.where(first_is_lower, next_probs[0], next_probs[1])
+                # per sample, the distribution of the target critic with the lowest expected value
+                # (of any number of critics: update_actor's min is over all of them too)
+                next_values = (next_probs * self.target_critic.support).sum(-1)  # [critics, batch]
+                lowest = next_values.argmin(0)  # [batch]
+                next_probs = next_probs[lowest, torch.arange(lowest.shape[0], device=lowest.device)]
             # Without CDQ each critic learns from its own target critic's distribution, as in the
             # report's code (its no-CDQ tasks, LeapCube*, were tuned that way): next_probs stays
             # [2, batch, atoms], and the loss below pairs target i with critic i.
@@ -938,7 +941,8 @@ def _is_number(text: str) -> bool:
 
 
 class MetricsLogger:
-    """One row per log call to metrics.csv (columns fixed by the first row), TensorBoard, wandb."""
+    """One row per log call to metrics.csv (a column per key logged, in the order first seen),
+    TensorBoard, wandb."""
 
     def __init__(self, run_dir: Path, args: Args, resume_env_steps: int | None = None):
         """A resumed run (``resume_env_steps``: its checkpoint's step) appends under the existing
@@ -977,12 +981,21 @@ class MetricsLogger:
             self.wandb = wandb.init(project=args.wandb_project, config=dataclasses.asdict(args), dir=str(run_dir))
 
     def log(self, row: dict[str, float]) -> None:
-        if self.columns is None:
-            self.columns = list(row)
-            with open(self.csv_path, "w", newline="") as f:
-                csv.writer(f).writerow(self.columns)
+        new_keys = [key for key in row if key not in (self.columns or ())]
+        if new_keys:
+            # the first row, or a key first logged now (a metric an edited update returns, a resumed
+            # run of an older version): the header widens, and earlier rows read blank under it
+            rows = []
+            if self.columns is not None:
+                with open(self.csv_path, newline="") as f:
+                    rows = list(csv.reader(f))[1:]
+            self.columns = [*(self.columns or ()), *new_keys]
+            partial = self.csv_path.with_suffix(".csv.tmp")
+            with open(partial, "w", newline="") as f:
+                csv.writer(f).writerows([self.columns, *rows])
+            os.replace(partial, self.csv_path)
         with open(self.csv_path, "a", newline="") as f:
-            csv.DictWriter(f, self.columns, extrasaction="ignore").writerow(row)
+            csv.DictWriter(f, self.columns).writerow(row)
         for key, value in row.items():
             if key != "env_steps" and isinstance(value, (int, float)) and math.isfinite(value):
                 self.tensorboard.add_scalar(key, value, row["env_steps"])
@@ -1132,6 +1145,10 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
                               f"({' '.join(str(error).split())}); resume a checkpoint fast_td3.py wrote for "
                               "this env, or start a new run") from None
         counters.update(checkpoint["counters"])
+        if args.use_target_actor and not checkpoint["config"].get("use_target_actor", False):
+            # a run without a target actor never moved it from the first weights: it starts from the
+            # actor, as a new run's does
+            agent.target_actor.load_state_dict(agent.actor.state_dict())
         # the schedule from this run's flags (--critic-lr, --total-steps, ...) from the first update on
         agent.set_learning_rates(counters["env_steps"] / total_steps)
         if "replay_buffer" in checkpoint:
@@ -1173,8 +1190,8 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     episode_return_sum = torch.zeros((), device=device)
     episode_length_sum = torch.zeros((), device=device)
     episode_count = torch.zeros((), device=device)
-    # every metric exists from the first row on (NaN until its first update): the CSV's columns are
-    # fixed by that row
+    # every metric exists from the first row on (NaN until its first update), so that the CSV's
+    # columns keep one order (a key an update returns beside these gets a column when first logged)
     nan = torch.full((), float("nan"), device=device)
     update_metrics = dict.fromkeys(("critic_loss", "q_mean", "critic_grad_norm", "actor_loss", "actor_grad_norm"), nan)
     row: dict[str, float] = {}
@@ -1296,13 +1313,16 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
             counters["wall_time_s"] += time.perf_counter() - iteration_start - eval_time
             # a stop signal's own checkpoint (below) is this one: written once, with its buffer
             if args.save_interval and iteration % args.save_interval == 0 and not (done_training or stop_signal):
+                save_start = time.perf_counter()
                 checkpoint_now(f"step_{env_steps}.pt")
+                # env_steps_per_s leaves the write out, as wall_time_s does
+                interval_start += time.perf_counter() - save_start
         if stop_signal:
             name = f"step_{counters['env_steps']}.pt"
             checkpoint_now(name, on_stop=True)
             # (tqdm.write: on a line of its own, not after the progress bar)
             tqdm.write(f"stopped by {signal.Signals(stop_signal[0]).name}; continue with --resume "
-                  f"{run_dir / 'checkpoints' / name}")
+                       f"{run_dir / 'checkpoints' / name}")
         else:
             # ended by --max-wall-time-s, a run is likely to go on under a larger budget (reproduce.py)
             checkpoint_now("final.pt", on_stop=counters["env_steps"] < total_steps)

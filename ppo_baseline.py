@@ -839,7 +839,8 @@ def _is_number(text: str) -> bool:
 
 
 class MetricsLogger:
-    """One row per log call to metrics.csv (columns fixed by the first row), TensorBoard, wandb."""
+    """One row per log call to metrics.csv (a column per key logged, in the order first seen),
+    TensorBoard, wandb."""
 
     def __init__(self, run_dir: Path, args: Args, resume_env_steps: int | None = None):
         """A resumed run (``resume_env_steps``: its checkpoint's step) appends under the existing
@@ -878,12 +879,21 @@ class MetricsLogger:
             self.wandb = wandb.init(project=args.wandb_project, config=dataclasses.asdict(args), dir=str(run_dir))
 
     def log(self, row: dict[str, float]) -> None:
-        if self.columns is None:
-            self.columns = list(row)
-            with open(self.csv_path, "w", newline="") as f:
-                csv.writer(f).writerow(self.columns)
+        new_keys = [key for key in row if key not in (self.columns or ())]
+        if new_keys:
+            # the first row, or a key first logged now (a metric an edited update returns, a resumed
+            # run of an older version): the header widens, and earlier rows read blank under it
+            rows = []
+            if self.columns is not None:
+                with open(self.csv_path, newline="") as f:
+                    rows = list(csv.reader(f))[1:]
+            self.columns = [*(self.columns or ()), *new_keys]
+            partial = self.csv_path.with_suffix(".csv.tmp")
+            with open(partial, "w", newline="") as f:
+                csv.writer(f).writerows([self.columns, *rows])
+            os.replace(partial, self.csv_path)
         with open(self.csv_path, "a", newline="") as f:
-            csv.DictWriter(f, self.columns, extrasaction="ignore").writerow(row)
+            csv.DictWriter(f, self.columns).writerow(row)
         for key, value in row.items():
             if key != "env_steps" and isinstance(value, (int, float)) and math.isfinite(value):
                 self.tensorboard.add_scalar(key, value, row["env_steps"])
@@ -1173,13 +1183,16 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
                 interval_start, interval_iterations = time.perf_counter(), 0
             counters["wall_time_s"] += time.perf_counter() - iteration_start - eval_time
             if args.save_interval and iteration % args.save_interval == 0 and not done_training:
+                save_start = time.perf_counter()
                 checkpoint_now(f"step_{iteration * steps_per_iteration}.pt")
+                # env_steps_per_s leaves the write out, as wall_time_s does
+                interval_start += time.perf_counter() - save_start
         if stop_signal:
             name = f"step_{counters['iteration'] * steps_per_iteration}.pt"
             checkpoint_now(name)
             # (tqdm.write: on a line of its own, not after the progress bar)
             tqdm.write(f"stopped by {signal.Signals(stop_signal[0]).name}; continue with --resume "
-                  f"{run_dir / 'checkpoints' / name}")
+                       f"{run_dir / 'checkpoints' / name}")
         else:
             checkpoint_now("final.pt")
     progress.close()

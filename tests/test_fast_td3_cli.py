@@ -237,3 +237,21 @@ def test_missing_env_says_what_to_pass(capsys):
     assert run_bad([], capsys) == (
         "fast_td3.py: error: pass --env NAME (for example --env T1JoystickRough) or --resume CHECKPOINT"
     )
+
+
+def test_a_target_actor_switched_on_at_resume_starts_from_the_actor(tmp_path):
+    """Without --use-target-actor the target actor never moves from the first weights; switched on
+    at resume, it used to give next actions of that untrained policy until the lerp caught up."""
+    out = tmp_path / "run"
+    fast_td3.main(["--env", "Pendulum-v1", "--total-steps", "40", "--learning-starts", "2", "--out", str(out),
+                   "--eval-interval", "0", *TINY])
+    first = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["agent"]["modules"]
+    actor_keys = [key for key in first if key.startswith("actor.")]
+    assert any(not torch.equal(first[key], first[f"target_{key}"]) for key in actor_keys)  # the actor learnt
+
+    # a tiny tau: after one more iteration the target actor is (almost) what it was at the resume
+    fast_td3.main(["--resume", str(out / "checkpoints" / "final.pt"), "--use-target-actor", "--tau", "1e-6",
+                   "--total-steps", "42"])
+    resumed = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["agent"]["modules"]
+    for key in actor_keys:
+        torch.testing.assert_close(resumed[f"target_{key}"], first[key], atol=1e-5, rtol=0)

@@ -399,3 +399,31 @@ def test_ensemble_linear_is_independent_linear_layers(module, in_features, share
     for grad, reference_grad in zip(grads, reference_grads):
         assert grad.shape == reference_grad.shape
         torch.testing.assert_close(grad, reference_grad)
+
+
+@pytest.mark.parametrize("module,agent_class", [(fast_td3, "FastTD3"), (fast_sac, "FastSAC")],
+                         ids=["fast_td3", "fast_sac"])
+def test_cdq_picks_the_lowest_of_any_number_of_critics(module, agent_class, monkeypatch):
+    """The critic class takes num_critics; the target's clipped double Q must choose among all of
+    them, as the actor loss's min does (it compared critics 0 and 1 only)."""
+    argv = ["--env", "Pendulum-v1", "--device", "cpu", "--num-envs", "4", "--batch-size", "64", "--actor-hidden-dims",
+            "32", "--critic-hidden-dims", "32", "--num-atoms", "3", "--v-min", "-1", "--v-max", "1"]
+    args = module.parse_args(argv)[0]
+    agent = getattr(module, agent_class)(args, 3, 3, 1, "cpu")
+    three = (3, 1, [32], 3, -1.0, 1.0, 3)
+    agent.critic, agent.target_critic = module.DistributionalTwinCritic(*three), module.DistributionalTwinCritic(*three)
+    # target critic 0 puts all mass on 0, critic 1 on +1, critic 2 on -1: the lowest is the last
+    with torch.no_grad():
+        last = agent.target_critic.net[-1]
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([[[-50.0, 50.0, -50.0]], [[-50.0, -50.0, 50.0]], [[50.0, -50.0, -50.0]]]))
+    captured = {}
+    original = module.project_distribution
+
+    def spy(next_probs, *rest):
+        captured["probs"] = next_probs
+        return original(next_probs, *rest)
+
+    monkeypatch.setattr(module, "project_distribution", spy)
+    agent.update_critic(random_batch(8))
+    torch.testing.assert_close(captured["probs"], torch.tensor([1.0, 0.0, 0.0]).expand(8, 3), atol=1e-6, rtol=0)

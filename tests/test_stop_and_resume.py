@@ -9,6 +9,7 @@ import itertools
 import math
 import re
 import signal
+import time
 from pathlib import Path
 
 import pytest
@@ -388,19 +389,22 @@ def test_a_run_whose_checkpoints_folder_is_a_link_resumes_in_place(tmp_path, mod
     assert not (tmp_path / "metrics.csv").exists()  # nothing beside the scratch folder
 
 
-@pytest.mark.parametrize("module,tiny,per_iteration,flag", [
-    pytest.param(*SCRIPTS[0].values, "--actor-init-scale", id="fast_td3"),
-    pytest.param(*SCRIPTS[1].values, "--actor-init-scale", id="fast_sac"),
-    pytest.param(*SCRIPTS[2].values, "--init-noise-std", id="ppo"),
+@pytest.mark.parametrize("module,tiny,per_iteration,flags", [
+    pytest.param(*SCRIPTS[0].values, ["--actor-init-scale", "0.37"], id="fast_td3"),
+    pytest.param(*SCRIPTS[1].values, ["--actor-init-scale", "0.37"], id="fast_sac"),
+    pytest.param(*SCRIPTS[2].values, ["--init-noise-std", "0.37"], id="ppo"),
+    # not an initialisation flag, but the scale of the returns the critics learnt
+    pytest.param(*SCRIPTS[0].values, ["--reward-normalization"], id="fast_td3-reward-normalization"),
+    pytest.param(*SCRIPTS[1].values, ["--reward-normalization"], id="fast_sac-reward-normalization"),
 ])
-def test_an_initialisation_flag_cannot_change_on_resume(tmp_path, module, tiny, per_iteration, flag):
+def test_an_initialisation_flag_cannot_change_on_resume(tmp_path, module, tiny, per_iteration, flags):
     """It only sets a new run's first weights; a resumed run's come from its checkpoint, so a new
     value used to be ignored without a word."""
     out = tmp_path / "run"
     module.main(["--env", "Pendulum-v1", "--total-steps", str(2 * per_iteration), "--out", str(out), *tiny])
     with pytest.raises(SystemExit) as stop:
-        module.main(["--resume", str(out / "checkpoints" / "final.pt"), flag, "0.37"])
-    prefix = f"{module.__name__}.py: error: {flag} cannot change on resume (the checkpoint has "
+        module.main(["--resume", str(out / "checkpoints" / "final.pt"), *flags])
+    prefix = f"{module.__name__}.py: error: {flags[0]} cannot change on resume (the checkpoint has "
     assert stop.value.code.startswith(prefix) and stop.value.code.endswith("); start a new run instead")
 
 
@@ -452,3 +456,36 @@ def test_optimiser_flags_given_with_resume_take_effect(tmp_path, module, tiny, p
     assert not holds(torch.load(out / "checkpoints" / "final.pt", weights_only=False)["agent"])
     module.main(["--resume", str(out / "checkpoints" / "final.pt"), "--total-steps", str(4 * per_iteration), *again])
     assert holds(torch.load(out / "checkpoints" / "final.pt", weights_only=False)["agent"])
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_a_key_first_logged_later_widens_the_metrics_header(tmp_path, module, tiny, per_iteration):
+    """A metric an edited update returns, or one a resumed run of a newer version logs, gets a column
+    (it was dropped from metrics.csv without a word: the first row fixed the columns)."""
+    args = module.parse_args(["--env", "Pendulum-v1", *tiny])[0]
+    logger = module.MetricsLogger(tmp_path, args)
+    logger.log({"env_steps": 1, "critic_loss": 0.5})
+    logger.log({"env_steps": 2, "critic_loss": 0.25, "td_error": 3.0})
+    logger.log({"env_steps": 3, "td_error": 4.0})
+    logger.close()
+    with open(tmp_path / "metrics.csv", newline="") as f:
+        assert list(csv.reader(f)) == [["env_steps", "critic_loss", "td_error"], ["1", "0.5"], ["2", "0.25", "3.0"],
+                                       ["3", "", "4.0"]]
+    events = EventAccumulator(str(tmp_path))
+    events.Reload()
+    assert [(event.step, event.value) for event in events.Scalars("td_error")] == [(2, 3.0), (3, 4.0)]
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_env_steps_per_s_leaves_checkpoint_writes_out(tmp_path, monkeypatch, module, tiny, per_iteration):
+    """As wall_time_s does: a row after a periodic checkpoint read as a collapse of the rate (with
+    multi-GB replay buffers written beside it, by orders of magnitude)."""
+    save_checkpoint, pause_s = module.save_checkpoint, 2.0
+    monkeypatch.setattr(module, "save_checkpoint", lambda *a, **k: (time.sleep(pause_s), save_checkpoint(*a, **k)))
+    out = tmp_path / "run"
+    module.main(["--env", "Pendulum-v1", "--total-steps", str(12 * per_iteration), "--out", str(out),
+                 "--log-interval", "2", "--eval-interval", "0", "--save-interval", "4", *tiny])
+    with open(out / "metrics.csv") as f:
+        rates = [float(row["env_steps_per_s"]) for row in csv.DictReader(f)]
+    # the rows after the writes at iterations 4 and 8 would show at most 2 iterations per pause
+    assert len(rates) == 6 and min(rates) > 4 * 2 * per_iteration / pause_s

@@ -840,54 +840,61 @@ def _is_number(text: str) -> bool:
 
 class MetricsLogger:
     """One row per log call to metrics.csv (a column per key logged, in the order first seen),
-    TensorBoard, wandb."""
+    TensorBoard, wandb. Files are touched from the first row on: a run stopped while it starts
+    leaves its run directory's metrics as they were."""
 
     def __init__(self, run_dir: Path, args: Args, resume_env_steps: int | None = None):
         """A resumed run (``resume_env_steps``: its checkpoint's step) appends under the existing
-        header, after dropping the rows logged past the checkpoint: that training is done again."""
-        self.csv_path = run_dir / "metrics.csv"
+        header; its first row drops the rows logged past the checkpoint: that training is done again."""
+        self.run_dir, self.csv_path, self.resume_env_steps = run_dir, run_dir / "metrics.csv", resume_env_steps
         self.columns: list[str] | None = None
-        if self.csv_path.exists():
-            with open(self.csv_path, newline="") as f:
-                reader = csv.reader(f)
-                self.columns = next(reader, None)
-                rows = list(reader)
-            if self.columns and "env_steps" in self.columns and resume_env_steps is not None:
-                column = self.columns.index("env_steps")
-                readable = [row for row in rows if len(row) == len(self.columns) and _is_number(row[column])]
-                kept = [row for row in readable if float(row[column]) <= resume_env_steps]
-                # rewritten even when nothing is dropped: a row torn by a crash would swallow the next
-                partial = self.csv_path.with_suffix(".csv.tmp")
-                with open(partial, "w", newline="") as f:
-                    csv.writer(f).writerows([self.columns, *kept])
-                os.replace(partial, self.csv_path)
-                if len(rows) > len(readable):
-                    print(f"metrics.csv: dropped {len(rows) - len(readable)} unreadable rows (torn by a crash?)")
-                if len(readable) > len(kept):
-                    print(f"metrics.csv: dropped {len(readable) - len(kept)} rows logged after env step "
-                          f"{resume_env_steps} (the checkpoint's); the resumed run logs them again")
-        from torch.utils.tensorboard import SummaryWriter
-
-        # purge_step hides TensorBoard events past the checkpoint in the same way
-        self.tensorboard = SummaryWriter(
-            str(run_dir), purge_step=None if resume_env_steps is None else resume_env_steps + 1
-        )
+        self.tensorboard = None
         self.wandb = None
         if args.wandb_project:
             import wandb
 
             self.wandb = wandb.init(project=args.wandb_project, config=dataclasses.asdict(args), dir=str(run_dir))
 
+    def _open(self) -> None:
+        if self.csv_path.exists():
+            with open(self.csv_path, newline="") as f:
+                reader = csv.reader(f)
+                self.columns = next(reader, None)
+                rows = list(reader)
+            if self.columns and "env_steps" in self.columns and self.resume_env_steps is not None:
+                column = self.columns.index("env_steps")
+                readable = [row for row in rows if len(row) == len(self.columns) and _is_number(row[column])]
+                kept = [row for row in readable if float(row[column]) <= self.resume_env_steps]
+                # rewritten even when nothing is dropped: a row torn by a crash would swallow the next
+                partial = self.csv_path.with_suffix(".csv.tmp")
+                with open(partial, "w", newline="") as f:
+                    csv.writer(f).writerows([self.columns, *kept])
+                os.replace(partial, self.csv_path)
+                if len(rows) > len(readable):
+                    tqdm.write(f"metrics.csv: dropped {len(rows) - len(readable)} unreadable rows (torn by a crash?)")
+                if len(readable) > len(kept):
+                    tqdm.write(f"metrics.csv: dropped {len(readable) - len(kept)} rows logged after env step "
+                               f"{self.resume_env_steps} (the checkpoint's); the resumed run logs them again")
+        from torch.utils.tensorboard import SummaryWriter
+
+        # purge_step hides TensorBoard events past the checkpoint in the same way
+        self.tensorboard = SummaryWriter(
+            str(self.run_dir), purge_step=None if self.resume_env_steps is None else self.resume_env_steps + 1
+        )
+
     def log(self, row: dict[str, float]) -> None:
+        if self.tensorboard is None:
+            self._open()
         new_keys = [key for key in row if key not in (self.columns or ())]
         if new_keys:
             # the first row, or a key first logged now (a metric an edited update returns, a resumed
-            # run of an older version): the header widens, and earlier rows read blank under it
+            # run of an older version): the header widens, and earlier rows get blanks under it
             rows = []
             if self.columns is not None:
                 with open(self.csv_path, newline="") as f:
                     rows = list(csv.reader(f))[1:]
             self.columns = [*(self.columns or ()), *new_keys]
+            rows = [row + [""] * (len(self.columns) - len(row)) for row in rows]
             partial = self.csv_path.with_suffix(".csv.tmp")
             with open(partial, "w", newline="") as f:
                 csv.writer(f).writerows([self.columns, *rows])
@@ -901,7 +908,8 @@ class MetricsLogger:
             self.wandb.log(row, step=int(row["env_steps"]))
 
     def close(self) -> None:
-        self.tensorboard.close()
+        if self.tensorboard is not None:
+            self.tensorboard.close()
         if self.wandb is not None:
             self.wandb.finish()
 

@@ -20,6 +20,7 @@ import fast_sac
 import fast_td3
 import ppo_baseline
 from envs import make_env
+from envs.gym_vec import GymVecEnv
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -469,8 +470,8 @@ def test_a_key_first_logged_later_widens_the_metrics_header(tmp_path, module, ti
     logger.log({"env_steps": 3, "td_error": 4.0})
     logger.close()
     with open(tmp_path / "metrics.csv", newline="") as f:
-        assert list(csv.reader(f)) == [["env_steps", "critic_loss", "td_error"], ["1", "0.5"], ["2", "0.25", "3.0"],
-                                       ["3", "", "4.0"]]
+        assert list(csv.reader(f)) == [["env_steps", "critic_loss", "td_error"], ["1", "0.5", ""],
+                                       ["2", "0.25", "3.0"], ["3", "", "4.0"]]
     events = EventAccumulator(str(tmp_path))
     events.Reload()
     assert [(event.step, event.value) for event in events.Scalars("td_error")] == [(2, 3.0), (3, 4.0)]
@@ -489,3 +490,26 @@ def test_env_steps_per_s_leaves_checkpoint_writes_out(tmp_path, monkeypatch, mod
         rates = [float(row["env_steps_per_s"]) for row in csv.DictReader(f)]
     # the rows after the writes at iterations 4 and 8 would show at most 2 iterations per pause
     assert len(rates) == 6 and min(rates) > 4 * 2 * per_iteration / pause_s
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_a_resume_stopped_while_it_starts_leaves_the_metrics_as_they_were(tmp_path, monkeypatch, module, tiny,
+                                                                          per_iteration):
+    """The rows past the checkpoint are dropped by the resumed run's first row, not as it starts: a
+    Ctrl-C during the first reset (a Playground compile takes minutes) dropped them, and the run's
+    later checkpoints, still there, lost their curve."""
+    out = tmp_path / "run"
+    module.main(["--env", "Pendulum-v1", "--total-steps", str(8 * per_iteration), "--out", str(out),
+                 "--log-interval", "2", "--eval-interval", "0", "--save-interval", "4", *tiny])
+    metrics = (out / "metrics.csv").read_bytes()
+    events = sorted(p.name for p in out.glob("events.out.tfevents.*"))
+
+    def interrupted(self):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(GymVecEnv, "reset", interrupted)
+    with pytest.raises(SystemExit) as stop:
+        module.main(["--resume", str(out / "checkpoints" / f"step_{4 * per_iteration}.pt")])
+    assert stop.value.code == 128 + signal.SIGINT
+    assert (out / "metrics.csv").read_bytes() == metrics
+    assert sorted(p.name for p in out.glob("events.out.tfevents.*")) == events

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-from envs import resolve_num_workers
+from envs import EnvError, resolve_num_workers
 from envs.base import EpisodeTracker, VecEnv
 
 
@@ -41,14 +41,30 @@ def _make_single(env_id: str, episode_length: int | None, render: bool, make_kwa
         if episode_length is not None:
             kwargs["max_episode_steps"] = episode_length
         env = gym.make(env_spec, **kwargs)
-        if not isinstance(env.action_space, gym.spaces.Box):
-            raise ValueError(
-                f"{env_id} has a {type(env.action_space).__name__} action space; "
-                "these algorithms need a continuous (Box) one"
-            )
+        _require_continuous_actions(env_id, env)
         return _FrameOrReason(gym.wrappers.FlattenObservation(env))
 
     return thunk
+
+
+def _require_continuous_actions(env_id: str, env: gym.Env) -> None:
+    if not isinstance(env.action_space, gym.spaces.Box):
+        raise EnvError(f"{env_id} has a {type(env.action_space).__name__} action space; "
+                       "these algorithms need a continuous (Box) one")
+
+
+def check_makes(env_id: str) -> None:
+    """Makes one ``env_id`` env in this process and raises EnvError where that fails for a missing
+    package or the env has no continuous actions: raised in a SubprocVecEnv worker, either reached
+    the user as the worker's traceback and a broken pipe."""
+    try:
+        env = gym.make(env_id)
+    except (gym.error.DependencyNotInstalled, ImportError) as error:
+        raise EnvError(f"{env_id} cannot be made here: {next(iter(str(error).splitlines()), '')}") from None
+    try:
+        _require_continuous_actions(env_id, env)
+    finally:
+        env.close()
 
 
 class _FrameOrReason(gym.Wrapper):

@@ -274,3 +274,29 @@ def test_worker_envs_dropped_unclosed_end_their_workers():
     while any(process.is_alive() for process in processes) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not any(process.is_alive() for process in processes)
+
+
+class _NeedsAMissingPackage(gym.Env):
+    def __init__(self):
+        raise gym.error.DependencyNotInstalled('Box2D is not installed, run `pip install "gymnasium[box2d]"`')
+
+
+@pytest.mark.parametrize("script", ["fast_td3", "fast_sac", "ppo_baseline"])
+def test_a_gymnasium_id_that_cannot_be_trained_stops_with_one_line(script, tmp_path, capsys):
+    """Raised in a SubprocVecEnv worker, a discrete action space or a missing package came back as
+    the worker's traceback and a broken pipe, after the run directory was made."""
+    module = __import__(script)
+    with pytest.raises(SystemExit) as stop:
+        module.main(["--env", "CartPole-v1", "--device", "cpu", "--out", str(tmp_path / "run")])
+    assert stop.value.code == (f"{script}.py: error: CartPole-v1 has a Discrete action space; these algorithms "
+                               "need a continuous (Box) one")
+    assert not (tmp_path / "run").exists()
+
+    gym.register("NeedsAMissingPackage-v0", entry_point=_NeedsAMissingPackage)
+    try:
+        with pytest.raises(EnvError) as error:
+            check_env_options("NeedsAMissingPackage-v0")
+    finally:
+        gym.registry.pop("NeedsAMissingPackage-v0")
+    assert str(error.value) == ('NeedsAMissingPackage-v0 cannot be made here: Box2D is not installed, run '
+                                '`pip install "gymnasium[box2d]"`')

@@ -339,6 +339,7 @@ def validate(args: Args) -> None:
         (args.v_min < args.v_max, f"--v-min ({args.v_min}) must be below --v-max ({args.v_max})"),
         (args.num_atoms >= 2, f"--num-atoms must be at least 2, got {args.num_atoms}"),
         (args.num_steps >= 1, f"--num-steps must be at least 1, got {args.num_steps}"),
+        (args.learning_starts >= 0, f"--learning-starts must be >= 0, got {args.learning_starts}"),
         (args.num_steps <= args.buffer_size, "--num-steps must not exceed --buffer-size"),
         (args.num_updates >= 1, f"--num-updates must be at least 1, got {args.num_updates}"),
         (args.policy_frequency >= 1, f"--policy-frequency must be at least 1, got {args.policy_frequency}"),
@@ -376,7 +377,14 @@ def validate(args: Args) -> None:
     # be another run's or none.
     in_run_dir = bool(args.resume) and Path(os.path.abspath(args.resume)).parent.name == "checkpoints" and (
         run_dir_of(args.resume) / "config.yaml").is_file()
+    # a checkpoints/ folder without config.yaml beside it: a copy of a run without it, or a folder
+    # merely named so
+    no_config = bool(args.resume) and not in_run_dir and Path(os.path.abspath(args.resume)).parent.name == "checkpoints"
     if args.resume and not in_run_dir and not args.out:
+        if no_config:
+            raise ConfigError(f"{args.resume} is in a checkpoints/ folder without a config.yaml beside it (every run "
+                              "writes one as it starts), so there is no run to continue; pass --out DIR for the "
+                              "resumed run")
         raise ConfigError(f"{args.resume} is not in a run directory's checkpoints/ folder (beside its config.yaml), "
                           "so there is no run to continue; pass --out DIR for the resumed run")
     if args.out:  # a resume may continue its own run directory, never write into another run's
@@ -387,6 +395,10 @@ def validate(args: Args) -> None:
                               "pass another --out")
         own_run = in_run_dir and existing.resolve() == run_dir_of(args.resume)
         if not own_run and ((existing / "metrics.csv").exists() or any((existing / "checkpoints").glob("*.pt"))):
+            if no_config and existing.resolve() == run_dir_of(args.resume):  # continuing it is what was asked
+                raise ConfigError(f"--out {args.out} holds {args.resume}'s run but no config.yaml, so it cannot be "
+                                  f"told from another run's folder; put back {existing / 'config.yaml'} (the resumed "
+                                  "run rewrites it) to continue there, or pass a new --out")
             resume = f"--resume {existing / 'checkpoints'}/<checkpoint>.pt"
             writer = checkpoint_writer(existing)
             if writer not in (None, "fast_sac.py"):  # another script's run: its own --resume continues it

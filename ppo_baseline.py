@@ -361,7 +361,14 @@ def validate(args: Args) -> None:
     # be another run's or none.
     in_run_dir = bool(args.resume) and Path(os.path.abspath(args.resume)).parent.name == "checkpoints" and (
         run_dir_of(args.resume) / "config.yaml").is_file()
+    # a checkpoints/ folder without config.yaml beside it: a copy of a run without it, or a folder
+    # merely named so
+    no_config = bool(args.resume) and not in_run_dir and Path(os.path.abspath(args.resume)).parent.name == "checkpoints"
     if args.resume and not in_run_dir and not args.out:
+        if no_config:
+            raise ConfigError(f"{args.resume} is in a checkpoints/ folder without a config.yaml beside it (every run "
+                              "writes one as it starts), so there is no run to continue; pass --out DIR for the "
+                              "resumed run")
         raise ConfigError(f"{args.resume} is not in a run directory's checkpoints/ folder (beside its config.yaml), "
                           "so there is no run to continue; pass --out DIR for the resumed run")
     if args.out:  # a resume may continue its own run directory, never write into another run's
@@ -372,6 +379,10 @@ def validate(args: Args) -> None:
                               "pass another --out")
         own_run = in_run_dir and existing.resolve() == run_dir_of(args.resume)
         if not own_run and ((existing / "metrics.csv").exists() or any((existing / "checkpoints").glob("*.pt"))):
+            if no_config and existing.resolve() == run_dir_of(args.resume):  # continuing it is what was asked
+                raise ConfigError(f"--out {args.out} holds {args.resume}'s run but no config.yaml, so it cannot be "
+                                  f"told from another run's folder; put back {existing / 'config.yaml'} (the resumed "
+                                  "run rewrites it) to continue there, or pass a new --out")
             resume = f"--resume {existing / 'checkpoints'}/<checkpoint>.pt"
             writer = checkpoint_writer(existing)
             if writer not in (None, SCRIPT):  # another script's run: its own --resume continues it
@@ -1190,7 +1201,8 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
                 metric_sums, metric_count = {}, 0
                 interval_start, interval_iterations = time.perf_counter(), 0
             counters["wall_time_s"] += time.perf_counter() - iteration_start - eval_time
-            if args.save_interval and iteration % args.save_interval == 0 and not done_training:
+            # a stop signal's own checkpoint (below) is this one: written once
+            if args.save_interval and iteration % args.save_interval == 0 and not (done_training or stop_signal):
                 save_start = time.perf_counter()
                 checkpoint_now(f"step_{iteration * steps_per_iteration}.pt")
                 # env_steps_per_s leaves the write out, as wall_time_s does

@@ -368,6 +368,7 @@ def run_bad(argv, capsys):
         (["--eval-interval", "5000", "--render-interval", "3000"],
          "--render-interval 3000 must be a multiple of --eval-interval 5000: videos are recorded at evaluations"),
         (["--alpha-lr", "-1"], "learning rates must be >= 0"),
+        (["--learning-starts", "-5"], "--learning-starts must be >= 0, got -5"),
         (["--max-wall-time-s", "-1"], "--max-wall-time-s must be >= 0 (0: no limit), got -1.0"),
         (["--domain-randomization"], "--domain-randomization True is not supported by gymnasium envs"),
         (["--seed", "-1"], "--seed must be in [0, 2**32), got -1"),

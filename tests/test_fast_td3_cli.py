@@ -77,6 +77,7 @@ def run_bad(argv, capsys):
          "--batch-size 5000 is larger than the replay buffer holds (buffer_size x num_envs = 400)"),
         (["--v-min", "5", "--v-max", "5"], "--v-min (5.0) must be below --v-max (5.0)"),
         (["--num-steps", "0"], "--num-steps must be at least 1, got 0"),
+        (["--learning-starts", "-5"], "--learning-starts must be >= 0, got -5"),
         (["--max-wall-time-s", "-1"], "--max-wall-time-s must be >= 0 (0: no limit), got -1.0"),
         (["--domain-randomization"], "--domain-randomization True is not supported by gymnasium envs"),
         (["--seed", "-1"], "--seed must be in [0, 2**32), got -1"),

@@ -206,6 +206,24 @@ def test_a_stop_on_a_periodic_save_writes_the_buffer_once(tmp_path, monkeypatch,
 
 
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_a_stop_on_a_periodic_save_writes_that_checkpoint_once(tmp_path, monkeypatch, module, tiny, per_iteration):
+    out = tmp_path / "run"
+    evaluate, save_checkpoint = module.evaluate, module.save_checkpoint
+    written = []
+
+    def stopped_during(*args):  # the last argument is the run's stop-signal list
+        args[-1].append(signal.SIGTERM)
+        return evaluate(*args)
+
+    monkeypatch.setattr(module, "evaluate", stopped_during)  # the evaluation at iteration 4
+    monkeypatch.setattr(module, "save_checkpoint", lambda path, *a: (written.append(path.name),
+                                                                     save_checkpoint(path, *a)))
+    module.main(["--env", "Pendulum-v1", "--total-steps", "10000", "--out", str(out), "--log-interval", "2",
+                 "--eval-interval", "4", "--save-interval", "4", *tiny])
+    assert written == [f"step_{4 * per_iteration}.pt"]
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
 def test_sigterm_writes_a_checkpoint_that_resumes(tmp_path, capsys, preempt, module, tiny, per_iteration):
     """SIGTERM to the whole process group (as `timeout` and clusters send it): the run stops after
     the iteration in flight, with its SubprocVecEnv workers still alive for a clean close. The
@@ -363,7 +381,9 @@ def test_a_checkpoint_kept_outside_a_run_directory_needs_an_out(tmp_path, capsys
     named.write_bytes(copy.read_bytes())
     with pytest.raises(SystemExit) as stop:
         module.main(["--resume", str(named), "--total-steps", str(4 * per_iteration)])
-    assert stop.value.code == refusal.replace(str(copy), str(named))
+    assert stop.value.code == (f"{module.__name__}.py: error: {named} is in a checkpoints/ folder without a "
+                               "config.yaml beside it (every run writes one as it starts), so there is no run to "
+                               "continue; pass --out DIR for the resumed run")
     named.unlink()
     (tmp_path / "other_run" / "checkpoints").rmdir()
     assert {path: path.read_bytes() for path in (tmp_path / "other_run").rglob("*") if path.is_file()} == before
@@ -513,3 +533,21 @@ def test_a_resume_stopped_while_it_starts_leaves_the_metrics_as_they_were(tmp_pa
     assert stop.value.code == 128 + signal.SIGINT
     assert (out / "metrics.csv").read_bytes() == metrics
     assert sorted(p.name for p in out.glob("events.out.tfevents.*")) == events
+
+
+@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
+def test_a_run_copied_without_its_config_yaml_says_how_to_continue_it(tmp_path, module, tiny, per_iteration):
+    """--out naming the checkpoint's own run was refused as "already holds a run; continue it with
+    --resume <that run>/checkpoints/<checkpoint>.pt", the command just given."""
+    run = tmp_path / "run"
+    module.main(["--env", "Pendulum-v1", "--total-steps", str(2 * per_iteration), "--out", str(run), *tiny])
+    (run / "config.yaml").unlink()
+    final = run / "checkpoints" / "final.pt"
+    with pytest.raises(SystemExit) as stop:
+        module.main(["--resume", str(final), "--total-steps", str(4 * per_iteration), "--out", str(run)])
+    assert stop.value.code == (f"{module.__name__}.py: error: --out {run} holds {final}'s run but no config.yaml, so "
+                               f"it cannot be told from another run's folder; put back {run / 'config.yaml'} (the "
+                               "resumed run rewrites it) to continue there, or pass a new --out")
+    (run / "config.yaml").write_text("")
+    module.main(["--resume", str(final), "--total-steps", str(4 * per_iteration)])
+    assert env_steps_column(run / "metrics.csv")[-1] == 4 * per_iteration

@@ -183,30 +183,14 @@ def test_a_final_evaluation_cut_short_runs_on_resume(tmp_path, monkeypatch, modu
     assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
 
 
-@pytest.mark.parametrize("save_buffer", ["always", "on_stop"])
-@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS[:2])
-def test_a_stop_on_a_periodic_save_writes_the_buffer_once(tmp_path, monkeypatch, module, tiny, per_iteration,
-                                                          save_buffer):
-    out = tmp_path / "run"
-    evaluate, save_replay_buffer = module.evaluate, module.save_replay_buffer
-    buffers_written = []
-
-    def stopped_during(*args):  # the last argument is the run's stop-signal list
-        args[-1].append(signal.SIGTERM)
-        return evaluate(*args)
-
-    monkeypatch.setattr(module, "evaluate", stopped_during)  # the evaluation at iteration 4
-    monkeypatch.setattr(module, "save_replay_buffer", lambda *a: (buffers_written.append(a[0].name),
-                                                                  save_replay_buffer(*a)))
-    module.main(["--env", "Pendulum-v1", "--total-steps", "10000", "--out", str(out), "--log-interval", "2",
-                 "--eval-interval", "4", "--save-interval", "4", "--save-buffer", save_buffer, *tiny])
-    name = f"step_{4 * per_iteration}"
-    assert buffers_written == [f"{name}.pt"]
-    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [f"{name}.buffer", f"{name}.pt"]
-
-
-@pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)
-def test_a_stop_on_a_periodic_save_writes_that_checkpoint_once(tmp_path, monkeypatch, module, tiny, per_iteration):
+@pytest.mark.parametrize("module,tiny,per_iteration,save_buffer", [
+    *[pytest.param(*script.values, flag, id=f"{script.id}-{flag}") for script in SCRIPTS[:2]
+      for flag in ("always", "on_stop")],
+    pytest.param(*SCRIPTS[2].values, None, id="ppo"),  # no replay buffer
+])
+def test_a_stop_on_a_periodic_save_writes_that_checkpoint_once(tmp_path, monkeypatch, module, tiny, per_iteration,
+                                                               save_buffer):
+    """With its replay buffer (the off-policy scripts); ppo_baseline.py wrote the checkpoint twice."""
     out = tmp_path / "run"
     evaluate, save_checkpoint = module.evaluate, module.save_checkpoint
     written = []
@@ -218,9 +202,18 @@ def test_a_stop_on_a_periodic_save_writes_that_checkpoint_once(tmp_path, monkeyp
     monkeypatch.setattr(module, "evaluate", stopped_during)  # the evaluation at iteration 4
     monkeypatch.setattr(module, "save_checkpoint", lambda path, *a: (written.append(path.name),
                                                                      save_checkpoint(path, *a)))
+    buffer_flags = []
+    if save_buffer is not None:
+        save_replay_buffer = module.save_replay_buffer
+        monkeypatch.setattr(module, "save_replay_buffer", lambda path, *a: (
+            written.append(path.with_suffix(".buffer").name), save_replay_buffer(path, *a)))
+        buffer_flags = ["--save-buffer", save_buffer]
     module.main(["--env", "Pendulum-v1", "--total-steps", "10000", "--out", str(out), "--log-interval", "2",
-                 "--eval-interval", "4", "--save-interval", "4", *tiny])
-    assert written == [f"step_{4 * per_iteration}.pt"]
+                 "--eval-interval", "4", "--save-interval", "4", *buffer_flags, *tiny])
+    name = f"step_{4 * per_iteration}"
+    files = [f"{name}.pt"] + ([f"{name}.buffer"] if save_buffer is not None else [])
+    assert written == files
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == sorted(files)
 
 
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)

@@ -142,8 +142,7 @@ def _check_robot_model(canonical: str, suite: str, options: dict[str, Any]) -> N
 
 def _checked(name: str, options: dict[str, Any]) -> tuple[str, str, set[str]]:
     """(canonical name, suite, supported options) of task ``name``, after refusing an unknown task,
-    an option its suite cannot honour, a missing robot model and a plain gymnasium id that cannot
-    be made here or has discrete actions."""
+    an option its suite cannot honour and a missing robot model."""
     canonical, suite = resolve_env(name)
     supported = _supported_options(canonical, suite)
     _refuse_unsupported(suite, options, supported)
@@ -151,10 +150,6 @@ def _checked(name: str, options: dict[str, Any]) -> tuple[str, str, set[str]]:
     if episode_length is not None and episode_length < 1:
         raise EnvError(f"--episode-length must be positive (or unset for the task's own), got {episode_length}")
     _check_robot_model(canonical, suite, options)
-    if suite == "gymnasium":  # any registered id: one env made here (cheap) shows it can be trained
-        from envs.gym_vec import check_makes
-
-        check_makes(canonical)
     return canonical, suite, supported
 
 
@@ -162,7 +157,11 @@ def check_env_options(name: str, *, num_envs: int | None = None, **options: Any)
     """Raises EnvError for an unknown task, an option its suite cannot honour, a missing robot model
     or a gymnasium id that cannot be trained (cheap: one gymnasium env at most is built); given
     ``num_envs``, also for a ``num_workers`` that does not divide it."""
-    _checked(name, options)
+    canonical, suite, _ = _checked(name, options)
+    if suite == "gymnasium":  # any registered id: one env made here (cheap) shows it can be trained
+        from envs.gym_vec import check_makes
+
+        check_makes(canonical)
     if num_envs is not None and options.get("num_workers") is not None:
         resolve_num_workers(num_envs, options["num_workers"])
 

@@ -375,11 +375,11 @@ def validate(args: Args) -> None:
     # <run>/config.yaml, which every run writes as it starts), unless --out names another; a
     # checkpoint kept anywhere else has no run directory of its own, and its grandparent folder may
     # be another run's or none.
-    in_run_dir = bool(args.resume) and Path(os.path.abspath(args.resume)).parent.name == "checkpoints" and (
-        run_dir_of(args.resume) / "config.yaml").is_file()
+    in_checkpoints = bool(args.resume) and Path(os.path.abspath(args.resume)).parent.name == "checkpoints"
+    in_run_dir = in_checkpoints and (run_dir_of(args.resume) / "config.yaml").is_file()
     # a checkpoints/ folder without config.yaml beside it: a copy of a run without it, or a folder
     # merely named so
-    no_config = bool(args.resume) and not in_run_dir and Path(os.path.abspath(args.resume)).parent.name == "checkpoints"
+    no_config = in_checkpoints and not in_run_dir
     if args.resume and not in_run_dir and not args.out:
         if no_config:
             raise ConfigError(f"{args.resume} is in a checkpoints/ folder without a config.yaml beside it (every run "

@@ -655,19 +655,19 @@ def project_distribution(
     rewards: torch.Tensor,
     bootstrap: torch.Tensor,
     discount: torch.Tensor,
-    v_min: float,
-    v_max: float,
+    support: torch.Tensor,
 ) -> torch.Tensor:
-    """C51 projection of r + bootstrap * discount * z onto the fixed support.
+    """C51 projection of r + bootstrap * discount * z onto the critic's support (evenly spaced
+    atoms from v_min = support[0] to v_max = support[-1]).
 
     next_probs [batch, num_atoms], or [critics, batch, num_atoms] for one target per critic;
     rewards, bootstrap (0/1), discount [batch]. Each atom's mass is split between the two support
     points around its target in proportion to closeness; targets outside [v_min, v_max] are clamped
     onto the end points. Total mass is conserved exactly.
     """
-    num_atoms = next_probs.shape[-1]
+    num_atoms = support.shape[0]
+    v_min, v_max = support[0], support[-1]
     delta_z = (v_max - v_min) / (num_atoms - 1)
-    support = torch.linspace(v_min, v_max, num_atoms, device=next_probs.device)
     target_z = rewards.unsqueeze(-1) + (bootstrap * discount).unsqueeze(-1) * support
     position = ((target_z.clamp(v_min, v_max) - v_min) / delta_z).clamp(0, num_atoms - 1)
     # lower is at most num_atoms - 2 so that lower + 1 always exists; an atom that lands exactly on
@@ -949,7 +949,7 @@ class FastSAC(nn.Module):
             discounted = batch["discount"] * batch["bootstrap"]
             soft_rewards = rewards - discounted * self.log_alpha.exp() * next_log_pi
             target = project_distribution(
-                next_probs, soft_rewards, batch["bootstrap"], batch["discount"], args.v_min, args.v_max
+                next_probs, soft_rewards, batch["bootstrap"], batch["discount"], self.critic.support
             )
         with torch.autocast(**self.autocast):
             logits = self.critic(critic_obs, batch["actions"])

@@ -32,7 +32,8 @@ def reference_projection(probs, rewards, bootstrap, discount, v_min, v_max):
 
 def project(probs, rewards, bootstrap, discount, v_min, v_max):
     as_t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)
-    return project_distribution(as_t(probs), as_t(rewards), as_t(bootstrap), as_t(discount), v_min, v_max).numpy()
+    support = torch.linspace(v_min, v_max, np.shape(probs)[-1])
+    return project_distribution(as_t(probs), as_t(rewards), as_t(bootstrap), as_t(discount), support).numpy()
 
 
 def random_probs(rng, batch, num_atoms):

@@ -877,10 +877,7 @@ class MetricsLogger:
                 readable = [row for row in rows if len(row) == len(self.columns) and _is_number(row[column])]
                 kept = [row for row in readable if float(row[column]) <= self.resume_env_steps]
                 # rewritten even when nothing is dropped: a row torn by a crash would swallow the next
-                partial = self.csv_path.with_suffix(".csv.tmp")
-                with open(partial, "w", newline="") as f:
-                    csv.writer(f).writerows([self.columns, *kept])
-                os.replace(partial, self.csv_path)
+                self._rewrite(kept)
                 if len(rows) > len(readable):
                     tqdm.write(f"metrics.csv: dropped {len(rows) - len(readable)} unreadable rows (torn by a crash?)")
                 if len(readable) > len(kept):
@@ -892,6 +889,14 @@ class MetricsLogger:
         self.tensorboard = SummaryWriter(
             str(self.run_dir), purge_step=None if self.resume_env_steps is None else self.resume_env_steps + 1
         )
+
+    def _rewrite(self, rows: list[list[str]]) -> None:
+        """metrics.csv becomes the header and ``rows``, whole or not at all (a stop mid-write keeps
+        the old file)."""
+        partial = self.csv_path.with_suffix(".csv.tmp")
+        with open(partial, "w", newline="") as f:
+            csv.writer(f).writerows([self.columns, *rows])
+        os.replace(partial, self.csv_path)
 
     def log(self, row: dict[str, float]) -> None:
         if self.tensorboard is None:
@@ -905,11 +910,7 @@ class MetricsLogger:
                 with open(self.csv_path, newline="") as f:
                     rows = list(csv.reader(f))[1:]
             self.columns = [*(self.columns or ()), *new_keys]
-            rows = [row + [""] * (len(self.columns) - len(row)) for row in rows]
-            partial = self.csv_path.with_suffix(".csv.tmp")
-            with open(partial, "w", newline="") as f:
-                csv.writer(f).writerows([self.columns, *rows])
-            os.replace(partial, self.csv_path)
+            self._rewrite([row + [""] * (len(self.columns) - len(row)) for row in rows])
         with open(self.csv_path, "a", newline="") as f:
             csv.DictWriter(f, self.columns).writerow(row)
         for key, value in row.items():

@@ -638,25 +638,31 @@ class ReplayBuffer:
     first one), except where that episode terminated.
     """
 
+    @staticmethod
+    def layout(num_obs: int, num_critic_obs: int, num_actions: int) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+        """Each stored field's shape per transition and its dtype. The next observations are stored,
+        not read from the following slot, because a finished episode's is its final observation."""
+        return {
+            "obs": ((num_obs,), torch.float32), "critic_obs": ((num_critic_obs,), torch.float32),
+            "next_obs": ((num_obs,), torch.float32), "next_critic_obs": ((num_critic_obs,), torch.float32),
+            "actions": ((num_actions,), torch.float32), "rewards": ((), torch.float32),
+            "dones": ((), torch.bool), "terminations": ((), torch.bool),
+        }
+
+    FIELDS = tuple(layout(0, 0, 0))
+
     def __init__(self, num_envs, capacity, num_obs, num_critic_obs, num_actions, device):
         self.num_envs, self.capacity, self.device = num_envs, capacity, torch.device(device)
-        shape = (num_envs, capacity)
-        # float32 obs, critic obs, next ones, actions and reward, and two bool flags per transition
-        needed = num_envs * capacity * (4 * (2 * (num_obs + num_critic_obs) + num_actions + 1) + 2)
+        layout = self.layout(num_obs, num_critic_obs, num_actions)
+        needed = num_envs * capacity * sum(math.prod(size) * dtype.itemsize for size, dtype in layout.values())
         free = free_memory(self.device)
         if free is not None and needed > free:
             raise ConfigError(
                 f"the replay buffer ({num_envs} envs x {capacity} steps) needs {needed / 2**30:.1f} GiB but "
                 f"{self.device} has {free / 2**30:.1f} GiB free; lower --buffer-size to at most "
                 f"{int(capacity * free / needed)} or use fewer --num-envs")
-        self.obs = torch.zeros(*shape, num_obs, device=device)
-        self.critic_obs = torch.zeros(*shape, num_critic_obs, device=device)
-        self.next_obs = torch.zeros(*shape, num_obs, device=device)
-        self.next_critic_obs = torch.zeros(*shape, num_critic_obs, device=device)
-        self.actions = torch.zeros(*shape, num_actions, device=device)
-        self.rewards = torch.zeros(*shape, device=device)
-        self.dones = torch.zeros(*shape, dtype=torch.bool, device=device)
-        self.terminations = torch.zeros(*shape, dtype=torch.bool, device=device)
+        for key, (size, dtype) in layout.items():  # self.obs, self.critic_obs, ..., self.terminations
+            setattr(self, key, torch.zeros(num_envs, capacity, *size, dtype=dtype, device=device))
         self.steps_written = 0  # per env; a host counter, so sampling needs no device sync
 
     def extend(self, obs, critic_obs, actions, rewards, dones, time_outs, next_obs, next_critic_obs):
@@ -671,7 +677,6 @@ class ReplayBuffer:
         self.next_critic_obs[:, slot] = next_critic_obs
         self.steps_written += 1
 
-    FIELDS = ("obs", "critic_obs", "next_obs", "next_critic_obs", "actions", "rewards", "dones", "terminations")
 
     def state_dict(self) -> dict:
         """The written steps of every env, copied to the host one env at a time: each env's written

@@ -151,7 +151,8 @@ class Args:
     num_minibatches: int
     """minibatches per epoch; each holds num_envs x num_steps_per_env / num_minibatches transitions"""
     learning_rate: float
-    """Adam learning rate (the start value of the adaptive and linear schedules)"""
+    """Adam learning rate (the start value of the adaptive and linear schedules; a resumed adaptive run
+    continues from its checkpoint's rate instead, moved into the bounds below)"""
     schedule: Literal["adaptive", "fixed", "linear"]
     """adaptive: from the KL to the rollout policy (rsl_rl); fixed; linear: decays to 0 at the end"""
     desired_kl: float
@@ -330,7 +331,8 @@ def validate(args: Args) -> None:
         # the bounds of the adaptive schedule only (the fixed and linear ones never read them)
         (args.schedule != "adaptive" or 0.0 < args.min_lr <= args.max_lr,
          f"need 0 < --min-lr ({args.min_lr}) <= --max-lr ({args.max_lr}) for the adaptive schedule"),
-        (args.schedule != "adaptive" or args.min_lr <= args.learning_rate <= args.max_lr,
+        # a fresh run's start value; a resumed one carries its checkpoint's rate (PPO.load_full_state)
+        (args.schedule != "adaptive" or bool(args.resume) or args.min_lr <= args.learning_rate <= args.max_lr,
          f"--learning-rate {args.learning_rate} must lie in [--min-lr, --max-lr] = [{args.min_lr}, {args.max_lr}] "
          "for the adaptive schedule"),
         (args.schedule != "adaptive" or args.desired_kl > 0, f"--desired-kl must be positive, got {args.desired_kl}"),
@@ -829,10 +831,14 @@ class PPO(nn.Module):
         self.optimizer.load_state_dict({**saved, "param_groups": [{**group, **own_flags}
                                                                   for group in saved["param_groups"]]})
         # The saved lr (a tensor, loaded onto the CPU) becomes a device tensor again. Only the adaptive
-        # schedule's is state to carry on; a fixed one is this run's, so that --learning-rate given with
-        # --resume takes effect (the linear schedule sets it every iteration).
+        # schedule's is state to carry on, clamped into this run's bounds (--min-lr/--max-lr may change on
+        # resume, and the rule keeps a rate outside them while the KL is on target); a fixed one is this
+        # run's, so that --learning-rate given with --resume takes effect (the linear schedule sets it
+        # every iteration).
         for group in self.optimizer.param_groups:
-            lr = float(group["lr"]) if self.args.schedule == "adaptive" else self.args.learning_rate
+            lr = self.args.learning_rate
+            if self.args.schedule == "adaptive":
+                lr = min(max(float(group["lr"]), self.args.min_lr), self.args.max_lr)
             group["lr"] = torch.tensor(lr, device=self.device)
 
 

@@ -192,6 +192,17 @@ def test_checkpoint_from_a_gpu_run_takes_this_devices_optimizer_flags():
     assert [(g["capturable"], g["fused"]) for g in restored.optimizer.param_groups] == [(False, False)]
 
 
+@pytest.mark.parametrize("saved_lr, expected", [(1e-4, 1e-3), (5e-2, 1e-2), (4e-3, 4e-3)])
+def test_a_resumed_adaptive_rate_starts_inside_this_runs_bounds(saved_lr, expected):
+    """--min-lr/--max-lr may change on resume, and the rule keeps a rate outside them while the KL is on
+    target; inside them the checkpoint's rate carries on, not this run's --learning-rate."""
+    state = make_agent(schedule="adaptive").full_state()
+    state["optimizer"]["param_groups"][0]["lr"] = torch.tensor(saved_lr)
+    restored = make_agent(schedule="adaptive", learning_rate=5e-3, min_lr=1e-3, max_lr=1e-2)
+    restored.load_full_state(state)
+    assert restored.lr.item() == pytest.approx(expected, rel=1e-6)
+
+
 def test_bf16_autocast_rounds_only_the_hidden_layers():
     """Under --amp the values and action means come from an fp32 last layer: a bf16 one would put them
     on bf16's grid (steps of 2**-7 near a value of 1.5), which the ratios, the KL and GAE read."""
@@ -322,6 +333,14 @@ def test_run_writes_metrics_and_checkpoint_then_resumes(tmp_path, monkeypatch):
     torch.save(final, out / "checkpoints" / "older.pt")
     args, _ = ppo_baseline.parse_args(["--resume", str(out / "checkpoints" / "older.pt")])
     assert args.num_epochs == 10 and args.num_minibatches == 2  # hparams.yaml for Pendulum-v1; the checkpoint
+
+    # adaptive bounds that leave out the first run's --learning-rate (1e-3): a fresh run would be refused
+    # (test_impossible_values_stop_before_anything_is_written), a resumed one carries its checkpoint's rate into them
+    ppo_baseline.main(["--resume", str(out / "checkpoints" / "final.pt"), "--total-steps", "544",
+                       "--min-lr", "2e-3", "--max-lr", "4e-3"])
+    rows = read_rows(out / "metrics.csv")
+    lowest, highest = torch.tensor([2e-3, 4e-3]).tolist()  # the bounds as the float32 rate holds them
+    assert int(rows[-1]["env_steps"]) == 544 and lowest <= float(rows[-1]["learning_rate"]) <= highest
 
 
 def test_cli_entry_point_runs_as_a_script(tmp_path):

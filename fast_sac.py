@@ -503,8 +503,14 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
         for key in FIXED_ON_RESUME:
             saved = base[key]  # the checkpoint's (hparams.yaml's where an older checkpoint lacks it)
             if getattr(args, key) != saved:
-                raise ConfigError(f"--{key.replace('_', '-')} cannot change on resume (the checkpoint has "
-                                  f"{saved}); start a new run instead")
+                flag = f"--{key.replace('_', '-')}"
+                # the checkpoint's value as it would be typed: --critic-hidden-dims 512 256, --no-obs-normalization
+                if isinstance(saved, bool):
+                    typed = flag if saved else f"--no-{flag[2:]}"
+                else:
+                    typed = f"{flag} {' '.join(map(str, saved)) if isinstance(saved, tuple) else saved}"
+                raise ConfigError(f"{flag} cannot change on resume (the checkpoint has {typed}); "
+                                  "start a new run instead")
         # The checkpoint's log_alpha is what a resumed run goes on from: a new --init-alpha would
         # be silently ignored.
         if args.init_alpha != base["init_alpha"]:

@@ -484,10 +484,16 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
         args.env = resolve_env(args.env)[0]
     if checkpoint is not None:
         for key in FIXED_ON_RESUME:
-            if getattr(args, key) != base[key]:
-                saved = list(base[key]) if isinstance(base[key], tuple) else base[key]
-                raise ConfigError(f"--{key.replace('_', '-')} cannot change on resume (the checkpoint has "
-                                  f"{saved}); start a new run instead")
+            saved = base[key]  # the checkpoint's (hparams.yaml's where an older checkpoint lacks it)
+            if getattr(args, key) != saved:
+                flag = f"--{key.replace('_', '-')}"
+                # the checkpoint's value as it would be typed: --critic-hidden-dims 512 256, --no-obs-normalization
+                if isinstance(saved, bool):
+                    typed = flag if saved else f"--no-{flag[2:]}"
+                else:
+                    typed = f"{flag} {' '.join(map(str, saved)) if isinstance(saved, tuple) else saved}"
+                raise ConfigError(f"{flag} cannot change on resume (the checkpoint has {typed}); "
+                                  "start a new run instead")
     validate(args)
     # final.pt's run is done, its final evaluation logged: resumed without more steps or time, it
     # would only write its files again. (A step_*.pt with the training done owes that evaluation.)

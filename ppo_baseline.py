@@ -468,10 +468,14 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
         for key in FROZEN_ON_RESUME:
             saved = base[key]  # the checkpoint's (hparams.yaml's where an older checkpoint lacks it)
             if getattr(args, key) != saved:
-                raise ConfigError(
-                    f"--{key.replace('_', '-')} cannot change on resume (the checkpoint has {saved!r}); "
-                    "start a new run instead"
-                )
+                flag = f"--{key.replace('_', '-')}"
+                # the checkpoint's value as it would be typed: --critic-hidden-dims 512 256, --no-obs-normalization
+                if isinstance(saved, bool):
+                    typed = flag if saved else f"--no-{flag[2:]}"
+                else:
+                    typed = f"{flag} {' '.join(map(str, saved)) if isinstance(saved, tuple) else saved}"
+                raise ConfigError(f"{flag} cannot change on resume (the checkpoint has {typed}); "
+                                  "start a new run instead")
     validate(args)
     # final.pt's run is done, its final evaluation logged: resumed without more steps or time, it
     # would only write its files again. (A step_*.pt with the training done owes that evaluation.)

@@ -429,9 +429,11 @@ def test_resume_refuses_a_different_env_or_architecture(tmp_path, capsys):
     fast_sac.save_checkpoint(path, fast_sac.FastSAC(args, 3, 3, 1, "cpu"), args,
                              {"iteration": 1, "updates": 0, "wall_time_s": 0.0})
     text = run_bad(["--resume", str(path), "--critic-hidden-dims", "64"], capsys)
-    assert text.startswith("fast_sac.py: error: --critic-hidden-dims cannot change on resume (the checkpoint has ")
+    assert text == ("fast_sac.py: error: --critic-hidden-dims cannot change on resume (the checkpoint has "
+                    "--critic-hidden-dims 32 32); start a new run instead")
     text = run_bad(["--resume", str(path), "--env", "HalfCheetah-v5"], capsys)
-    assert text.startswith("fast_sac.py: error: --env cannot change on resume")
+    assert text == ("fast_sac.py: error: --env cannot change on resume (the checkpoint has --env Pendulum-v1); "
+                    "start a new run instead")
     text = run_bad(["--resume", str(path), "--obs-normalization" if not args.obs_normalization
                     else "--no-obs-normalization"], capsys)
     assert text.startswith("fast_sac.py: error: --obs-normalization cannot change on resume")

@@ -200,11 +200,13 @@ def test_resume_refuses_a_different_architecture_and_accepts_more_envs(tmp_path,
     checkpoint = str(out / "checkpoints" / "final.pt")
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["final.buffer", "final.pt"]
     text = run_bad(["--resume", checkpoint, "--critic-hidden-dims", "32"], capsys)
-    assert text == ("fast_td3.py: error: --critic-hidden-dims cannot change on resume (the checkpoint has [16]); "
-                    "start a new run instead")
+    # the checkpoint's value as it would be typed
+    assert text == ("fast_td3.py: error: --critic-hidden-dims cannot change on resume (the checkpoint has "
+                    "--critic-hidden-dims 16); start a new run instead")
     # the networks learnt on normalised observations: raw ones would be nonsense to them
     text = run_bad(["--resume", checkpoint, "--no-obs-normalization"], capsys)
-    assert text.startswith("fast_td3.py: error: --obs-normalization cannot change on resume")
+    assert text == ("fast_td3.py: error: --obs-normalization cannot change on resume (the checkpoint has "
+                    "--obs-normalization); start a new run instead")
     row = fast_td3.main(["--resume", checkpoint, "--num-envs", "4", "--total-steps", "200", "--save-buffer", "never"])
     assert row["env_steps"] == 200 and row["iteration"] == 75  # 50 iterations of 2 envs, then 25 of 4
     assert ("replay buffer not restored (its obs has shape (2, 50, 3), this run's (4, 50, 3)): it refills from empty"

@@ -459,9 +459,10 @@ def test_bad_checkpoints_and_changed_architecture_are_refused(tmp_path, capsys):
     ppo_baseline.save_checkpoint(run_dir / "checkpoints" / "final.pt", agent, args, {"iteration": 1})
     text = run_bad(["--resume", str(run_dir / "checkpoints" / "final.pt"), "--actor-hidden-dims", "32"], capsys)
     assert text == ("ppo_baseline.py: error: --actor-hidden-dims cannot change on resume (the checkpoint has "
-                    "(16,)); start a new run instead")
+                    "--actor-hidden-dims 16); start a new run instead")
     text = run_bad(["--resume", str(run_dir / "checkpoints" / "final.pt"), "--env", "HalfCheetah-v5"], capsys)
-    assert "--env cannot change on resume (the checkpoint has 'Pendulum-v1')" in text
+    assert text == ("ppo_baseline.py: error: --env cannot change on resume (the checkpoint has --env Pendulum-v1); "
+                    "start a new run instead")
     assert sorted(p.name for p in run_dir.rglob("*")) == ["checkpoints", "final.pt"]
 
 

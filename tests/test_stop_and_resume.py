@@ -403,23 +403,26 @@ def test_a_run_whose_checkpoints_folder_is_a_link_resumes_in_place(tmp_path, mod
     assert not (tmp_path / "metrics.csv").exists()  # nothing beside the scratch folder
 
 
-@pytest.mark.parametrize("module,tiny,per_iteration,flags", [
-    pytest.param(*SCRIPTS[0].values, ["--actor-init-scale", "0.37"], id="fast_td3"),
-    pytest.param(*SCRIPTS[1].values, ["--actor-init-scale", "0.37"], id="fast_sac"),
-    pytest.param(*SCRIPTS[2].values, ["--init-noise-std", "0.37"], id="ppo"),
+# the last value: the checkpoint's (hparams.yaml's for Pendulum-v1), as it would be typed
+@pytest.mark.parametrize("module,tiny,per_iteration,flags,saved", [
+    pytest.param(*SCRIPTS[0].values, ["--actor-init-scale", "0.37"], "--actor-init-scale 0.01", id="fast_td3"),
+    pytest.param(*SCRIPTS[1].values, ["--actor-init-scale", "0.37"], "--actor-init-scale 0.01", id="fast_sac"),
+    pytest.param(*SCRIPTS[2].values, ["--init-noise-std", "0.37"], "--init-noise-std 1.0", id="ppo"),
     # not an initialisation flag, but the scale of the returns the critics learnt
-    pytest.param(*SCRIPTS[0].values, ["--reward-normalization"], id="fast_td3-reward-normalization"),
-    pytest.param(*SCRIPTS[1].values, ["--reward-normalization"], id="fast_sac-reward-normalization"),
+    pytest.param(*SCRIPTS[0].values, ["--reward-normalization"], "--no-reward-normalization",
+                 id="fast_td3-reward-normalization"),
+    pytest.param(*SCRIPTS[1].values, ["--reward-normalization"], "--no-reward-normalization",
+                 id="fast_sac-reward-normalization"),
 ])
-def test_an_initialisation_flag_cannot_change_on_resume(tmp_path, module, tiny, per_iteration, flags):
+def test_an_initialisation_flag_cannot_change_on_resume(tmp_path, module, tiny, per_iteration, flags, saved):
     """It only sets a new run's first weights; a resumed run's come from its checkpoint, so a new
     value used to be ignored without a word."""
     out = tmp_path / "run"
     module.main(["--env", "Pendulum-v1", "--total-steps", str(2 * per_iteration), "--out", str(out), *tiny])
     with pytest.raises(SystemExit) as stop:
         module.main(["--resume", str(out / "checkpoints" / "final.pt"), *flags])
-    prefix = f"{module.__name__}.py: error: {flags[0]} cannot change on resume (the checkpoint has "
-    assert stop.value.code.startswith(prefix) and stop.value.code.endswith("); start a new run instead")
+    assert stop.value.code == (f"{module.__name__}.py: error: {flags[0]} cannot change on resume (the checkpoint "
+                               f"has {saved}); start a new run instead")
 
 
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS[1:])

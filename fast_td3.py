@@ -683,7 +683,6 @@ class ReplayBuffer:
         self.next_critic_obs[:, slot] = next_critic_obs
         self.steps_written += 1
 
-
     def state_dict(self) -> dict:
         """The written steps of every env, copied to the host one env at a time: each env's written
         slots are contiguous, while all envs' together are not and would need a device copy as

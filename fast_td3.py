@@ -1048,12 +1048,7 @@ def save_checkpoint(path: Path, agent: FastTD3, args: Args, counters: dict) -> N
         "config": dataclasses.asdict(args),
         "agent": agent.full_state(),
         "counters": counters,
-        "rng": {
-            "torch": torch.get_rng_state(),
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-            "numpy": np.random.get_state(),
-            "python": random.getstate(),
-        },
+        "rng": rng_state(next(agent.parameters()).device),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
@@ -1085,10 +1080,22 @@ def signals_caught(*signums: int):
             signal.signal(sig, handler)
 
 
-def restore_rng(rng: dict) -> None:
+def rng_state(device: torch.device) -> dict:
+    """The random generators' states; of the GPUs', only the training device's, so that a run saved
+    on an 8-GPU node resumes on a 1-GPU one."""
+    return {"torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
+            "numpy": np.random.get_state(), "python": random.getstate()}
+
+
+def restore_rng(rng: dict, device: torch.device) -> None:
     torch.set_rng_state(rng["torch"])
-    if rng["cuda"] is not None and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(rng["cuda"])
+    cuda = rng["cuda"]
+    if isinstance(cuda, list):  # checkpoints from before rng_state held every visible GPU's state
+        index = device.index or 0
+        cuda = cuda[index] if index < len(cuda) else None
+    if cuda is not None and device.type == "cuda":
+        torch.cuda.set_rng_state(cuda, device)
     np.random.set_state(rng["numpy"])
     random.setstate(rng["python"])
 
@@ -1168,7 +1175,7 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     if checkpoint is not None:
         try:  # shapes and contents only meet the agent here (load_checkpoint checked the layout)
             agent.load_full_state(checkpoint["agent"])
-            restore_rng(checkpoint["rng"])
+            restore_rng(checkpoint["rng"], device)
         except torch.OutOfMemoryError:  # a RuntimeError too, but not a checkpoint that does not fit
             raise
         except (KeyError, RuntimeError, TypeError, ValueError) as error:

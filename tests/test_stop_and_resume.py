@@ -547,3 +547,48 @@ def test_a_run_copied_without_its_config_yaml_says_how_to_continue_it(tmp_path, 
     (run / "config.yaml").write_text("")
     module.main(["--resume", str(final), "--total-steps", str(4 * per_iteration)])
     assert env_steps_column(run / "metrics.csv")[-1] == 4 * per_iteration
+
+
+class FakeCudaGenerator:
+    """Stands in for one GPU's generator in torch.cuda.default_generators (this machine has none)."""
+
+    def __init__(self, state):
+        self.state = state
+
+    def get_state(self):
+        return self.state
+
+    def set_state(self, state):
+        self.state = state
+
+
+def pretend_gpus(monkeypatch, states):
+    """torch.cuda's own get/set_rng_state, against one fake generator per state, CUDA initialised."""
+    generators = tuple(FakeCudaGenerator(state) for state in states)
+    for module in (torch.cuda, torch.cuda.random):
+        monkeypatch.setattr(module, "is_initialized", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "default_generators", generators)
+    return generators
+
+
+@pytest.mark.parametrize("module", [fast_td3, fast_sac, ppo_baseline])
+def test_a_checkpoint_from_a_node_with_more_gpus_restores_the_training_gpus_state(monkeypatch, module):
+    cuda_1 = torch.device("cuda", 1)
+    pretend_gpus(monkeypatch, [torch.full((8,), 10, dtype=torch.uint8), torch.full((8,), 11, dtype=torch.uint8)])
+    saved = module.rng_state(cuda_1)
+    assert torch.equal(saved["cuda"], torch.full((8,), 11, dtype=torch.uint8))  # cuda:1's, and only it
+    assert module.rng_state(torch.device("cpu"))["cuda"] is None  # a CPU run draws nothing on a GPU
+
+    (only_gpu,) = pretend_gpus(monkeypatch, [torch.zeros(8, dtype=torch.uint8)])
+    cuda_0 = torch.device("cuda", 0)
+    module.restore_rng(saved, cuda_0)
+    assert torch.equal(only_gpu.state, saved["cuda"])
+    # checkpoints written before rng_state held a list, one state per visible GPU: this GPU's entry
+    module.restore_rng({**saved, "cuda": [torch.full((8,), 20, dtype=torch.uint8),
+                                          torch.full((8,), 21, dtype=torch.uint8)]}, cuda_0)
+    assert torch.equal(only_gpu.state, torch.full((8,), 20, dtype=torch.uint8))
+    # ... and none where the list has no entry for it (a 1-GPU run resumed on cuda:1 of two GPUs)
+    generators = pretend_gpus(monkeypatch, [torch.zeros(8, dtype=torch.uint8)] * 2)
+    module.restore_rng({**saved, "cuda": [torch.full((8,), 30, dtype=torch.uint8)]}, cuda_1)
+    assert [generator.state.tolist() for generator in generators] == [[0] * 8] * 2

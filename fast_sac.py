@@ -407,11 +407,12 @@ def validate(args: Args) -> None:
 
 
 # What the networks' shapes and inputs depend on (obs_normalization: they learnt on normalised
-# observations; reward_normalization: the critics learnt returns on that scale), actor_init_scale,
+# observations; reward_normalization: the critics learnt returns on that scale; log_std_min/max:
+# the actor's log-std head maps onto them, so new bounds change its policy), actor_init_scale,
 # which only a new run's first weights use, and num_envs, which turns the iteration counter into
 # env steps (step_<env steps>.pt, metrics.csv): a resumed run must keep them.
 FIXED_ON_RESUME = ("env", "num_envs", "actor_hidden_dims", "critic_hidden_dims", "num_atoms", "v_min", "v_max",
-                   "obs_normalization", "reward_normalization", "actor_init_scale")
+                   "obs_normalization", "reward_normalization", "actor_init_scale", "log_std_min", "log_std_max")
 
 
 def checkpoint_writer(run_dir: Path) -> str | None:

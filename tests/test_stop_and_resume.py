@@ -413,6 +413,8 @@ def test_a_run_whose_checkpoints_folder_is_a_link_resumes_in_place(tmp_path, mod
                  id="fast_td3-reward-normalization"),
     pytest.param(*SCRIPTS[1].values, ["--reward-normalization"], "--no-reward-normalization",
                  id="fast_sac-reward-normalization"),
+    # the actor's log-std head maps onto [--log-std-min, --log-std-max]: new bounds, another policy
+    pytest.param(*SCRIPTS[1].values, ["--log-std-max", "2.0"], "--log-std-max 0.0", id="fast_sac-log-std-max"),
 ])
 def test_an_initialisation_flag_cannot_change_on_resume(tmp_path, module, tiny, per_iteration, flags, saved):
     """It only sets a new run's first weights; a resumed run's come from its checkpoint, so a new

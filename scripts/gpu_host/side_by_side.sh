@@ -1,9 +1,12 @@
 #!/bin/bash
-# The three ten-minute GPU-host runs of the Playground, PPO and HumanoidBench-like issues, side by
-# side on one machine (16 cores, one GPU), so that they need ~15 minutes of device time together:
-#   cores 0-7, sharing the GPU: fast_td3.py and ppo_baseline.py on T1JoystickFlat, MAXT s each;
-#   cores 8-15: fast_td3.py on HBLike-H1Walk-v0 with 8 workers, MAXT_HB s.
-# The two T1 runs share the GPU, so each one's env-steps/s is below a run alone on the machine.
+# The three ten-minute GPU-host runs of the Playground, PPO and HumanoidBench-like issues on one
+# machine (16 cores, one GPU):
+#   cores 0-7: fast_td3.py on T1JoystickFlat for MAXT s, then ppo_baseline.py on it for MAXT s;
+#   cores 8-15, from the start: fast_td3.py on HBLike-H1Walk-v0 with 8 workers, MAXT_HB s.
+# The T1 runs take turns because sharing the GPU halved FastTD3's env-steps/s (H100, 2026-12-21:
+# ~9,000 beside PPO, ~18,000 once PPO stopped), which no longer compares with the report's runs
+# alone on a GPU. T1_SHARE=1 runs them at once (~15 minutes of device time for all three, instead
+# of ~25).
 #
 #   bash scripts/gpu_host/side_by_side.sh WAIT_S
 # starts the runs once per machine (under setsid, so they outlive the command), then copies the
@@ -14,9 +17,10 @@
 # from the repository root with the wheels in .whl/ and the Menagerie stand-in in menagerie/
 # (scripts/gpu_host_env.sh). Environment overrides: MAXT (620), MAXT_HB (610), T1_EVAL (2000
 # iterations), PPO_EVAL (90 iterations), T1_ENV, HB_ENV, HB_WORKERS (8), CORES_A (0-7), CORES_B
-# (8-15), *_EXTRA (more flags), GPU_ENV (the setup script).
+# (8-15), T1_SHARE, *_EXTRA (more flags), GPU_ENV (the setup script).
 STATE=/tmp/side_by_side; RUNS=runs/side_by_side
-export CORES_A CORES_B MAXT MAXT_HB T1_EVAL PPO_EVAL T1_ENV HB_ENV HB_WORKERS T1_EXTRA PPO_EXTRA HB_EXTRA GPU_ENV
+export CORES_A CORES_B MAXT MAXT_HB T1_EVAL PPO_EVAL T1_ENV HB_ENV HB_WORKERS T1_SHARE T1_EXTRA PPO_EXTRA HB_EXTRA
+export GPU_ENV
 
 if [ "$1" = --drive ]; then  # the runs themselves (started below under setsid)
   source "${GPU_ENV:-scripts/gpu_host_env.sh}" || { echo "setup failed" > $STATE/done; exit 1; }
@@ -27,14 +31,15 @@ if [ "$1" = --drive ]; then  # the runs themselves (started below under setsid)
     local name=$1 cores=$2; shift 2
     ( taskset -c "$cores" "$@" > $STATE/$name.log 2>&1; echo $? > $STATE/$name.rc ) &
   }
-  start t1_td3 "${CORES_A:-0-7}" python3 fast_td3.py --env "${T1_ENV:-T1JoystickFlat}" --out $RUNS/t1_td3 \
-    --max-wall-time-s "${MAXT:-620}" --eval-interval "${T1_EVAL:-2000}" --log-interval 250 \
-    --save-interval 2000 --save-buffer never $T1_EXTRA
-  start ppo "${CORES_A:-0-7}" python3 ppo_baseline.py --env "${T1_ENV:-T1JoystickFlat}" --out $RUNS/ppo \
-    --max-wall-time-s "${MAXT:-620}" --eval-interval "${PPO_EVAL:-90}" $PPO_EXTRA
   start hb_td3 "${CORES_B:-8-15}" python3 fast_td3.py --env "${HB_ENV:-HBLike-H1Walk-v0}" \
     --num-workers "${HB_WORKERS:-8}" --out $RUNS/hb_td3 --max-wall-time-s "${MAXT_HB:-610}" \
     --save-buffer never $HB_EXTRA
+  start t1_td3 "${CORES_A:-0-7}" python3 fast_td3.py --env "${T1_ENV:-T1JoystickFlat}" --out $RUNS/t1_td3 \
+    --max-wall-time-s "${MAXT:-620}" --eval-interval "${T1_EVAL:-2000}" --log-interval 250 \
+    --save-interval 2000 --save-buffer never $T1_EXTRA
+  [ "${T1_SHARE:-0}" = 1 ] || wait $!  # the T1 FastTD3 run alone on the GPU first
+  start ppo "${CORES_A:-0-7}" python3 ppo_baseline.py --env "${T1_ENV:-T1JoystickFlat}" --out $RUNS/ppo \
+    --max-wall-time-s "${MAXT:-620}" --eval-interval "${PPO_EVAL:-90}" $PPO_EXTRA
   wait
   echo finished > $STATE/done
   exit 0

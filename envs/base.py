@@ -12,7 +12,8 @@ suite an env comes from. Shapes, with N = num_envs:
                                             actor-critic needs no special case.
 
 ``step(actions) -> (obs, rewards, dones, infos)``
-    actions float32 [N, num_actions] in [-1, 1]; the env maps them onto its own action space.
+    actions float32 [N, num_actions] in [-1, 1]; the env maps them onto its own action space
+            (another shape: ValueError, from check_actions).
     obs     float32 [N, num_obs]    after the automatic reset of finished envs
     rewards float32 [N]
     dones   bool    [N]             the episode ended at this step (terminated or truncated);
@@ -69,6 +70,13 @@ class VecEnv(ABC):
         self, actions: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict[str, Any]]:
         """Step every env; returns (obs, rewards, dones, infos) as documented above."""
+
+    def check_actions(self, actions: torch.Tensor) -> None:
+        """For the top of step(): a wrong shape was cropped or broadcast silently by some suites
+        (and worker counts) and came back from JAX's tracer, naming no actions, in others."""
+        if tuple(actions.shape) != (self.num_envs, self.num_actions):
+            raise ValueError(f"actions must have shape [num_envs, num_actions] = [{self.num_envs}, "
+                             f"{self.num_actions}], got {list(actions.shape)}")
 
     def render(self) -> np.ndarray:
         raise NotImplementedError(f"{type(self).__name__} has no renderer")

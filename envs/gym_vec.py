@@ -48,15 +48,19 @@ def _make_single(env_id: str, episode_length: int | None, render: bool, make_kwa
 
 
 def _require_continuous_actions(env_id: str, env: gym.Env) -> None:
-    if not isinstance(env.action_space, gym.spaces.Box):
-        raise EnvError(f"{env_id} has a {type(env.action_space).__name__} action space; "
+    space = env.action_space
+    if not isinstance(space, gym.spaces.Box):
+        raise EnvError(f"{env_id} has a {type(space).__name__} action space; "
                        "these algorithms need a continuous (Box) one")
+    if not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):  # [-1, 1] maps onto them
+        raise EnvError(f"{env_id}'s action space {space} is unbounded; these algorithms need finite "
+                       "bounds (wrap the env in a gymnasium ActionWrapper whose action_space has them)")
 
 
 def check_makes(env_id: str) -> None:
     """Makes one ``env_id`` env in this process and raises EnvError where that fails for a missing
-    package or the env has no continuous actions: raised in a SubprocVecEnv worker, either reached
-    the user as the worker's traceback and a broken pipe."""
+    package or the env has no bounded continuous actions: raised in a SubprocVecEnv worker, either
+    reached the user as the worker's traceback and a broken pipe."""
     try:
         env = gym.make(env_id)
     except (gym.error.DependencyNotInstalled, ImportError) as error:
@@ -235,6 +239,7 @@ class GymVecEnv(VecEnv):
         return obs, obs
 
     def step(self, actions: torch.Tensor):
+        self.check_actions(actions)
         unit = actions.detach().float().cpu().clamp(-1.0, 1.0)
         scaled = self.action_low + (unit + 1.0) * 0.5 * (self.action_high - self.action_low)
         if self.num_workers > 1:  # [workers, envs per worker, ...] in and out, in env order

@@ -530,6 +530,7 @@ class PlaygroundVecEnv(VecEnv):
 
         if self._carry is None:
             raise RuntimeError("call reset() before step()")
+        self.check_actions(actions)  # before the jitted step, which would trace the wrong shape
         # A private contiguous copy, so that the caller changing its tensor in place cannot race
         # JAX reading it asynchronously.
         actions = actions.detach().to(device=self.device, dtype=torch.float32)

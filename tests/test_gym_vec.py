@@ -300,3 +300,38 @@ def test_a_gymnasium_id_that_cannot_be_trained_stops_with_one_line(script, tmp_p
         gym.registry.pop("NeedsAMissingPackage-v0")
     assert str(error.value) == ('NeedsAMissingPackage-v0 cannot be made here: Box2D is not installed, run '
                                 '`pip install "gymnasium[box2d]"`')
+
+
+class _UnboundedActions(gym.Env):
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,))
+    action_space = gym.spaces.Box(-np.inf, np.inf, (1,))
+
+
+def test_an_action_space_without_finite_bounds_is_refused():
+    """Actions in [-1, 1] map onto the bounds: infinite ones made every action NaN, without a word."""
+    gym.register("UnboundedActions-v0", entry_point=_UnboundedActions)
+    try:
+        with pytest.raises(EnvError) as error:
+            check_env_options("UnboundedActions-v0")
+    finally:
+        gym.registry.pop("UnboundedActions-v0")
+    assert str(error.value) == ("UnboundedActions-v0's action space Box(-inf, inf, (1,), float32) is unbounded; "
+                                "these algorithms need finite bounds (wrap the env in a gymnasium ActionWrapper "
+                                "whose action_space has them)")
+
+
+@pytest.mark.parametrize("num_workers", [1, 2])
+def test_actions_of_another_shape_are_refused_with_any_worker_count(num_workers):
+    """One worker cropped a [5, 1] or [4, 2] batch to what it needed and two reshaped a [4]; now
+    every worker count refuses them all."""
+    env = GymVecEnv("Pendulum-v1", 4, seed=0, num_workers=num_workers)
+    try:
+        env.reset()
+        for shape in [(4,), (5, 1), (4, 2)]:
+            with pytest.raises(ValueError) as error:
+                env.step(torch.zeros(shape))
+            assert str(error.value) == f"actions must have shape [num_envs, num_actions] = [4, 1], got {list(shape)}"
+        obs, rewards, dones, infos = env.step(torch.zeros(4, 1))  # the envs go on
+        assert obs.shape == (4, 3) and rewards.shape == (4,)
+    finally:
+        env.close()

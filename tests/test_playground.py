@@ -144,6 +144,18 @@ def test_cartpole_termination_is_not_a_time_out(cartpole):
     assert obs.isfinite().all()
 
 
+def test_actions_of_another_shape_are_refused_before_a_trace(cartpole):
+    """They came back from JAX's tracer (scan carry types, vmap sizes), each after a new compile."""
+    cartpole.reset()
+    cartpole.step(torch.zeros(NUM_ENVS, 1))
+    traces = cartpole.step_traces
+    for shape in [(NUM_ENVS,), (NUM_ENVS, 2), (NUM_ENVS - 1, 1)]:
+        with pytest.raises(ValueError) as error:
+            cartpole.step(torch.zeros(shape))
+        assert str(error.value) == f"actions must have shape [num_envs, num_actions] = [4, 1], got {list(shape)}"
+    assert cartpole.step_traces == traces
+
+
 def test_envs_of_one_configuration_share_their_compiled_step(monkeypatch):
     import envs.playground as playground
 

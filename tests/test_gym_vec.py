@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -276,6 +277,16 @@ def test_worker_envs_dropped_unclosed_end_their_workers():
     assert not any(process.is_alive() for process in processes)
 
 
+@contextlib.contextmanager
+def registered(env_id: str, env_class: type[gym.Env]):
+    """env_id in gymnasium's registry for the block only, so no other test sees it."""
+    gym.register(env_id, entry_point=env_class)
+    try:
+        yield
+    finally:
+        gym.registry.pop(env_id)
+
+
 class _NeedsAMissingPackage(gym.Env):
     def __init__(self):
         raise gym.error.DependencyNotInstalled('Box2D is not installed, run `pip install "gymnasium[box2d]"`')
@@ -292,12 +303,8 @@ def test_a_gymnasium_id_that_cannot_be_trained_stops_with_one_line(script, tmp_p
                                "need a continuous (Box) one")
     assert not (tmp_path / "run").exists()
 
-    gym.register("NeedsAMissingPackage-v0", entry_point=_NeedsAMissingPackage)
-    try:
-        with pytest.raises(EnvError) as error:
-            check_env_options("NeedsAMissingPackage-v0")
-    finally:
-        gym.registry.pop("NeedsAMissingPackage-v0")
+    with registered("NeedsAMissingPackage-v0", _NeedsAMissingPackage), pytest.raises(EnvError) as error:
+        check_env_options("NeedsAMissingPackage-v0")
     assert str(error.value) == ('NeedsAMissingPackage-v0 cannot be made here: Box2D is not installed, run '
                                 '`pip install "gymnasium[box2d]"`')
 
@@ -309,12 +316,8 @@ class _UnboundedActions(gym.Env):
 
 def test_an_action_space_without_finite_bounds_is_refused():
     """Actions in [-1, 1] map onto the bounds: infinite ones made every action NaN, without a word."""
-    gym.register("UnboundedActions-v0", entry_point=_UnboundedActions)
-    try:
-        with pytest.raises(EnvError) as error:
-            check_env_options("UnboundedActions-v0")
-    finally:
-        gym.registry.pop("UnboundedActions-v0")
+    with registered("UnboundedActions-v0", _UnboundedActions), pytest.raises(EnvError) as error:
+        check_env_options("UnboundedActions-v0")
     assert str(error.value) == ("UnboundedActions-v0's action space Box(-inf, inf, (1,), float32) is unbounded; "
                                 "these algorithms need finite bounds (wrap the env in a gymnasium ActionWrapper "
                                 "whose action_space has them)")

@@ -108,6 +108,9 @@ class Args:
     """bf16 autocast; auto: on for CUDA, off for CPU"""
     compile_mode: Literal["default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"]
     """torch.compile mode on CUDA ("reduce-overhead" captures CUDA graphs; "default" does not)"""
+    overlap: bool
+    """run each iteration's updates while its env step runs (on CUDA, on a stream of their own): they
+    learn from the buffer as it was before that step, whose transition goes in after them"""
     wandb_project: str | None
     """also log to this Weights & Biases project (needs wandb installed)"""
 
@@ -788,22 +791,26 @@ class RewardScale(nn.Module):
 
 
 class ExplorationNoise(nn.Module):
-    """Gaussian action noise with a per-env scale ~ U[std_min, std_max], redrawn at env resets."""
+    """Gaussian action noise with a per-env scale ~ U[std_min, std_max], redrawn at env resets. It
+    draws from a generator of its own, so the actions taken never depend on how many random numbers
+    the updates drew before them (--overlap moves the updates from after the env step to before it)."""
 
-    def __init__(self, num_envs: int, std_min: float, std_max: float, device):
+    def __init__(self, num_envs: int, std_min: float, std_max: float, device, seed: int = 0):
         super().__init__()
         self.std_min, self.std_max = std_min, std_max
+        self.generator = torch.Generator(device).manual_seed(seed)
         self.register_buffer("scales", self._draw(num_envs, device))
 
     def _draw(self, count: int, device) -> torch.Tensor:
-        return torch.empty(count, 1, device=device).uniform_(self.std_min, self.std_max)
+        return torch.empty(count, 1, device=device).uniform_(self.std_min, self.std_max, generator=self.generator)
 
     def redraw(self, dones: torch.Tensor) -> None:
         fresh = self._draw(self.scales.shape[0], self.scales.device)
         self.scales.copy_(torch.where(dones.unsqueeze(1), fresh, self.scales))
 
     def forward(self, actions: torch.Tensor) -> torch.Tensor:
-        return (actions + torch.randn_like(actions) * self.scales).clamp(-1.0, 1.0)
+        draws = torch.randn(actions.shape, generator=self.generator, device=actions.device, dtype=actions.dtype)
+        return (actions + draws * self.scales).clamp(-1.0, 1.0)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1039,7 +1046,7 @@ class MetricsLogger:
             self.wandb.finish()
 
 
-def save_checkpoint(path: Path, agent: FastTD3, args: Args, counters: dict) -> None:
+def save_checkpoint(path: Path, agent: FastTD3, args: Args, counters: dict, generators: dict | None = None) -> None:
     """Everything needed to resume except the replay buffer (gigabytes: save_replay_buffer writes it
     on its own) and per-env state (envs restart on resume, with fresh noise scales). Written to a
     temporary file, then renamed, so a crash mid-write never leaves a truncated checkpoint behind."""
@@ -1048,7 +1055,7 @@ def save_checkpoint(path: Path, agent: FastTD3, args: Args, counters: dict) -> N
         "config": dataclasses.asdict(args),
         "agent": agent.full_state(),
         "counters": counters,
-        "rng": rng_state(next(agent.parameters()).device),
+        "rng": rng_state(next(agent.parameters()).device, generators),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
@@ -1080,16 +1087,20 @@ def signals_caught(*signums: int):
             signal.signal(sig, handler)
 
 
-def rng_state(device: torch.device) -> dict:
-    """The random generators' states; of the GPUs', only the training device's, so that a run saved
-    on an 8-GPU node resumes on a 1-GPU one."""
+def rng_state(device: torch.device, generators: dict[str, torch.Generator] | None = None) -> dict:
+    """The random generators' states (the global ones and the script's own ``generators``); of the
+    GPUs', only the training device's, so that a run saved on an 8-GPU node resumes on a 1-GPU one."""
     return {"torch": torch.get_rng_state(),
             "cuda": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
-            "numpy": np.random.get_state(), "python": random.getstate()}
+            "numpy": np.random.get_state(), "python": random.getstate(),
+            "generators": {name: generator.get_state() for name, generator in (generators or {}).items()}}
 
 
-def restore_rng(rng: dict, device: torch.device) -> None:
+def restore_rng(rng: dict, device: torch.device, generators: dict[str, torch.Generator] | None = None) -> None:
     torch.set_rng_state(rng["torch"])
+    for name, state in rng.get("generators", {}).items():
+        if name in (generators or {}):
+            generators[name].set_state(state)
     cuda = rng["cuda"]
     if isinstance(cuda, list):  # checkpoints from before rng_state held every visible GPU's state
         index = device.index or 0
@@ -1165,7 +1176,8 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
                          **{**env_options, "num_workers": eval_workers})
 
     agent = FastTD3(args, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
-    noise = ExplorationNoise(args.num_envs, args.std_min, args.std_max, device)
+    noise = ExplorationNoise(args.num_envs, args.std_min, args.std_max, device, seed=args.seed)
+    generators = {"exploration": noise.generator}  # checkpointed beside the global generators
     buffer = ReplayBuffer(args.num_envs, args.buffer_size, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
     counters = {"iteration": 0, "env_steps": 0, "updates": 0, "wall_time_s": 0.0}
     # Whole iterations, rounded down, counted from where a resumed run is (--num-envs may change on
@@ -1175,7 +1187,7 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     if checkpoint is not None:
         try:  # shapes and contents only meet the agent here (load_checkpoint checked the layout)
             agent.load_full_state(checkpoint["agent"])
-            restore_rng(checkpoint["rng"], device)
+            restore_rng(checkpoint["rng"], device, generators)
         except torch.OutOfMemoryError:  # a RuntimeError too, but not a checkpoint that does not fit
             raise
         except (KeyError, RuntimeError, TypeError, ValueError) as error:
@@ -1208,6 +1220,32 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
         update_critic = torch.compile(update_critic, mode=mode)
         update_actor = torch.compile(update_actor, mode=mode)
         policy = torch.compile(policy, mode=mode)
+    # --overlap: the card runs an iteration's updates while the simulator steps (JAX's kernels, or
+    # CPU workers while the host waits), on a stream of their own so that the env step, which waits
+    # for the default stream's actions, does not also wait for them. Safe because the update stream
+    # first waits for all the default stream did (the last insert, the normaliser update, this
+    # policy call), the env step reads only the actions, and the default stream waits for the
+    # updates before the insert and the next policy call, which read or write what they touch.
+    update_stream = torch.cuda.Stream(device) if args.overlap and on_cuda else None
+
+    def run_updates() -> None:
+        """num_updates critic updates (and every policy_frequency-th, an actor update), queued on
+        update_stream where there is one; nothing here waits for the device."""
+        if update_stream is not None:
+            update_stream.wait_stream(torch.cuda.current_stream(device))
+        with torch.cuda.stream(update_stream) if update_stream is not None else contextlib.nullcontext():
+            for _ in range(args.num_updates):
+                batch = buffer.sample(args.batch_size, args.num_steps, args.gamma)
+                if on_cuda:
+                    torch.compiler.cudagraph_mark_step_begin()
+                # clone: CUDA-graph outputs are overwritten by the next replay
+                update_metrics.update({k: v.clone() for k, v in update_critic(batch).items()})
+                counters["updates"] += 1
+                actor_step = counters["updates"] % args.policy_frequency == 0
+                if actor_step:
+                    update_metrics.update({k: v.clone() for k, v in update_actor(batch).items()})
+                agent.soft_update(actor_too=actor_step and args.use_target_actor)
+            agent.set_learning_rates(counters["env_steps"] / total_steps)
 
     run_dir = Path(args.out) if args.out else (
         run_dir_of(args.resume) if args.resume
@@ -1244,7 +1282,7 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
         path = run_dir / "checkpoints" / name
         # a buffer under this name from an abandoned branch of the run must not pair with it
         path.with_suffix(".buffer").unlink(missing_ok=True)
-        save_checkpoint(path, agent, args, dict(counters))
+        save_checkpoint(path, agent, args, dict(counters), generators)
         if args.save_buffer == "always" or (on_stop and args.save_buffer == "on_stop"):
             save_replay_buffer(path, buffer)
 
@@ -1285,7 +1323,12 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
                     agent.obs_norm.update(obs)
                     agent.critic_obs_norm.update(critic_obs)
                 actions = noise(policy(agent.normalize(obs, critic_obs)[0]))
+            updating = iteration >= first_update_iteration
+            if updating and args.overlap:  # from the buffer as it is before this step
+                run_updates()
             next_obs, rewards, dones, infos = envs.step(actions)
+            if update_stream is not None:
+                torch.cuda.current_stream(device).wait_stream(update_stream)
             buffer.extend(obs, critic_obs, actions, rewards, dones, infos["time_outs"],
                           infos["final_obs"], infos["final_critic_obs"])
             if args.reward_normalization:
@@ -1296,19 +1339,8 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
             episode_count += dones.sum()
             obs, critic_obs = next_obs, infos["critic_obs"]
 
-            if iteration >= first_update_iteration:
-                for _ in range(args.num_updates):
-                    batch = buffer.sample(args.batch_size, args.num_steps, args.gamma)
-                    if on_cuda:
-                        torch.compiler.cudagraph_mark_step_begin()
-                    # clone: CUDA-graph outputs are overwritten by the next replay
-                    update_metrics.update({k: v.clone() for k, v in update_critic(batch).items()})
-                    counters["updates"] += 1
-                    actor_step = counters["updates"] % args.policy_frequency == 0
-                    if actor_step:
-                        update_metrics.update({k: v.clone() for k, v in update_actor(batch).items()})
-                    agent.soft_update(actor_too=actor_step and args.use_target_actor)
-                agent.set_learning_rates(counters["env_steps"] / total_steps)
+            if updating and not args.overlap:  # from the buffer with this step's transition in it
+                run_updates()
             counters["iteration"] = iteration = iteration + 1
             counters["env_steps"] += args.num_envs
             env_steps = counters["env_steps"]

@@ -40,6 +40,7 @@ defaults:
   save_buffer: on_stop           # the replay buffer beside the checkpoint a stop signal leaves
   obs_normalization: true
   fast_td3:
+    overlap: true                # the updates run while the envs step (fast_td3.py's Args.overlap)
     batch_size: 32768
     buffer_size: 51200           # per env: replay holds buffer_size x num_envs transitions
     learning_starts: 10

@@ -49,7 +49,7 @@ import tyro
 import yaml
 from tqdm import tqdm
 
-from envs import EnvError, auto_num_workers, check_env_options, make_env, resolve_env
+from envs import EnvError, auto_num_workers, check_env_options, make_env, resolve_env, user_cache_dir
 
 ALGORITHM = "fast_td3"
 # The "algorithm" tag each of the three scripts writes into its checkpoints, and the script.
@@ -1216,6 +1216,10 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     update_critic, update_actor = agent.update_critic, agent.update_actor
     policy = agent.act
     if args.compile == "on" or (args.compile == "auto" and on_cuda):
+        # TorchInductor's compiled graphs are kept beside JAX's compilations, so that a machine's
+        # later runs load them; a TORCHINDUCTOR_CACHE_DIR the user set wins, and
+        # TORCHINDUCTOR_FX_GRAPH_CACHE=0 TORCHINDUCTOR_AUTOGRAD_CACHE=0 turn caching off.
+        os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", user_cache_dir("inductor"))
         mode = args.compile_mode if on_cuda else None
         update_critic = torch.compile(update_critic, mode=mode)
         update_actor = torch.compile(update_actor, mode=mode)

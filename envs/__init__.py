@@ -26,11 +26,17 @@ import torch
 from envs.base import VecEnv
 
 __all__ = ["EnvError", "VecEnv", "auto_num_workers", "check_env_options", "make_env", "resolve_env",
-           "resolve_num_workers"]
+           "resolve_num_workers", "user_cache_dir"]
 
 
 class EnvError(ValueError):
     """A task name or env option that cannot be honoured; the message says how to fix it."""
+
+
+def user_cache_dir(kind: str) -> str:
+    """Where compilations of ``kind`` ("jax", "inductor") are kept between runs: ~/.cache/fast_td3/KIND,
+    under $XDG_CACHE_HOME when set."""
+    return os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "fast_td3", kind)
 
 
 def _gymnasium_ids() -> list[str]:

@@ -34,7 +34,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from envs import EnvError
+from envs import EnvError, user_cache_dir
 from envs.base import VecEnv
 from envs.menagerie import menagerie_dir, missing_message
 
@@ -193,7 +193,7 @@ def _point_playground_at_menagerie(name: str, menagerie_path: str | os.PathLike 
 
 def default_compilation_cache_dir() -> str:
     """Where compiled resets and steps are kept between runs unless JAX is told elsewhere."""
-    return os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "fast_td3", "jax")
+    return user_cache_dir("jax")
 
 
 def _keep_compilations_between_runs() -> None:

@@ -30,6 +30,7 @@ the JSON under "profile".
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import statistics
 import sys
@@ -227,15 +228,9 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
     actor_updates_per_iteration = args.num_updates / args.policy_frequency
     state["updates"] = 0
 
-    def iteration(mark_every_call: bool):
-        with torch.no_grad():
-            if on_cuda and mark_every_call:
-                torch.compiler.cudagraph_mark_step_begin()
-            actions = policy(agent.normalize(state["obs"], state["critic_obs"])[0])
-        next_obs, rewards, dones, infos = envs.step(actions)
-        buffer.extend(state["obs"], state["critic_obs"], actions, rewards, dones, infos["time_outs"],
-                      infos["final_obs"], infos["final_critic_obs"])
-        state["obs"], state["critic_obs"] = next_obs, infos["critic_obs"]
+    update_stream = torch.cuda.Stream(device) if on_cuda else None
+
+    def updates(mark_every_call: bool = False):
         for _ in range(args.num_updates):
             batch = buffer.sample(args.batch_size, args.num_steps, args.gamma)
             if on_cuda:
@@ -250,9 +245,32 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
                 update_actor(batch)
             agent.soft_update(actor_too=False)
 
+    def iteration(mark_every_call: bool, overlap: bool = False):
+        """One training iteration as fast_td3.py runs it, with --overlap (the updates queued on a
+        stream of their own before the env step) or without (after the insert)."""
+        with torch.no_grad():
+            if on_cuda and mark_every_call:
+                torch.compiler.cudagraph_mark_step_begin()
+            actions = policy(agent.normalize(state["obs"], state["critic_obs"])[0])
+        if overlap:
+            if update_stream is not None:
+                update_stream.wait_stream(torch.cuda.current_stream(device))
+            with torch.cuda.stream(update_stream) if update_stream is not None else contextlib.nullcontext():
+                updates(mark_every_call)
+        next_obs, rewards, dones, infos = envs.step(actions)
+        if overlap and update_stream is not None:
+            torch.cuda.current_stream(device).wait_stream(update_stream)
+        buffer.extend(state["obs"], state["critic_obs"], actions, rewards, dones, infos["time_outs"],
+                      infos["final_obs"], infos["final_critic_obs"])
+        state["obs"], state["critic_obs"] = next_obs, infos["critic_obs"]
+        if not overlap:
+            updates(mark_every_call)
+
     # As training runs it: one CUDA-graph step per critic update, the actor update and the next
     # policy call inside it. Then with a step of their own each, to see whether sharing one costs.
+    results["updates"] = time_torch(updates, device, repeats, warmup=3)
     results["iteration"] = time_host(lambda: iteration(False), device, repeats, warmup=3)
+    results["iteration_overlap"] = time_host(lambda: iteration(False, overlap=True), device, repeats, warmup=3)
     # (on CPU there is no step to mark: it would time the same iteration again)
     results["iteration_marked"] = time_host(lambda: iteration(True), device, repeats, warmup=3) if on_cuda else None
     # what the iteration would cost if its pieces cost what they cost alone
@@ -265,7 +283,9 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
     if profile:
         profiles = {"critic_update": profile_update(critic_step, device, results["critic_update"]),
                     "actor_update": profile_update(actor_step, device, results["actor_update"]),
-                    "iteration": profile_update(lambda: iteration(False), device, results["iteration"])}
+                    "iteration": profile_update(lambda: iteration(False), device, results["iteration"]),
+                    "iteration_overlap": profile_update(lambda: iteration(False, overlap=True), device,
+                                                        results["iteration_overlap"])}
 
     # --- floors ---
     # the floors at the precision the updates run in: bf16 under autocast, float32 without
@@ -292,6 +312,9 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
     }
     updates_floor = args.num_updates * floors["critic_update"] + actor_updates_per_iteration * floors["actor_update"]
     floors["iteration"] = (results["bare_physics"] or results["env_step"]) + updates_floor
+    floors["updates"] = updates_floor
+    # overlapped, an iteration can at best cost the longer of the env step and the updates
+    floors["iteration_overlap"] = max(results["bare_physics"] or results["env_step"], updates_floor)
     if on_cuda:
         floors["iteration_marked"] = floors["iteration"]
     # The throughput issue's own yardstick: the iteration against the env step as measured (the
@@ -305,7 +328,11 @@ def benchmark(args: fast_td3.Args, repeats: int, profile: bool = False) -> dict:
         "env_step_and_update_floors_seconds": env_step_and_update_floors,
         "env_steps_per_s": args.num_envs / results["env_step"],
         "iterations_per_s": 1.0 / results["iteration"],
-        "training_env_steps_per_s": args.num_envs / results["iteration"], "profile": profiles,
+        "training_env_steps_per_s": args.num_envs / results["iteration"],
+        "training_env_steps_per_s_overlap": args.num_envs / results["iteration_overlap"],
+        "env_step_and_updates_seconds": {"sum": results["env_step"] + results["updates"],
+                                         "max": max(results["env_step"], results["updates"])},
+        "profile": profiles,
     }
 
 
@@ -329,9 +356,16 @@ def table(report: dict) -> str:
     yardstick = report["env_step_and_update_floors_seconds"]
     lines.append(f"iteration against env step + update floors ({yardstick * 1e3:.3f} ms): "
                  f"{report['seconds']['iteration'] / yardstick:.2f}x")
+    measured = report["env_step_and_updates_seconds"]
+    lines.append(f"env step and updates as timed alone: sum {measured['sum'] * 1e3:.3f} ms, "
+                 f"max {measured['max'] * 1e3:.3f} ms")
+    for name in ("iteration", "iteration_overlap"):
+        seconds = report["seconds"][name]
+        lines.append(f"{name}: {seconds / measured['sum']:.2f}x their sum, {seconds / measured['max']:.2f}x their max")
     lines.append(f"env-steps/s (env only) {report['env_steps_per_s']:,.0f}; "
                  f"iterations/s {report['iterations_per_s']:.1f} "
-                 f"({report['training_env_steps_per_s']:,.0f} env-steps/s while training)")
+                 f"({report['training_env_steps_per_s']:,.0f} env-steps/s while training, "
+                 f"{report['training_env_steps_per_s_overlap']:,.0f} with --overlap)")
     ceilings = report["ceilings"]
     lines.append(f"ceilings: {ceilings['matmul_dtype']} matmul {ceilings['matmul_flops'] / 1e12:.3g} TFLOP/s, "
                  f"copy {ceilings['copy_bytes_per_s'] / 1e9:.3g} GB/s")

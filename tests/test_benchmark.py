@@ -43,7 +43,8 @@ def test_benchmark_smoke_on_cpu(tmp_path):
     assert json.loads(out.read_text()) == reports
     report = reports[0]
     assert report["num_envs"] == 2 and report["card"] == "cpu"
-    pieces = ("env_step", "policy", "replay_insert", "replay_sample", "critic_update", "actor_update", "iteration")
+    pieces = ("env_step", "policy", "replay_insert", "replay_sample", "critic_update", "actor_update", "updates",
+              "iteration", "iteration_overlap")
     seconds = report["seconds"]
     for piece in pieces:
         assert seconds[piece] > 0
@@ -53,6 +54,14 @@ def test_benchmark_smoke_on_cpu(tmp_path):
     # 4 critic updates per iteration, an actor update after every 2nd
     assert report["pieces_sum_seconds"] == pytest.approx(pieces_alone(seconds, 4, 2))
     assert report["seconds"]["bare_physics"] is None  # not a Playground task
+    # the overlapped iteration against the env step and the updates timed alone; its floor is the
+    # longer of the two floors, the serial iteration's their sum
+    alone = report["env_step_and_updates_seconds"]
+    assert alone == {"sum": seconds["env_step"] + seconds["updates"],
+                     "max": max(seconds["env_step"], seconds["updates"])}
+    floors = report["floor_seconds"]
+    assert floors["iteration_overlap"] == max(seconds["env_step"], floors["updates"])
+    assert floors["iteration"] == pytest.approx(seconds["env_step"] + floors["updates"])
     # the floor of the critic update follows the layer sizes: (3+1) x 8 + 8 x 5 multiply-adds per critic
     critic_forward = 2 * 2 * (4 * 8 + 8 * 5)
     actor_forward = 2 * (3 * 8 + 8 * 1)
@@ -83,7 +92,8 @@ def test_benchmark_profile_on_cpu(tmp_path, capsys):
     out = tmp_path / "bench.json"
     reports = benchmark.main(tiny_argv(out, profile=True))
     profile = json.loads(out.read_text())[0]["profile"]
-    assert profile == reports[0]["profile"] and set(profile) == {"critic_update", "actor_update", "iteration"}
+    assert profile == reports[0]["profile"] and set(profile) == {"critic_update", "actor_update", "iteration",
+                                                                       "iteration_overlap"}
     for summary in profile.values():
         assert summary["kernels"] and summary["distinct_kernels"] >= len(summary["kernels"])
         assert summary["wall_ms"] > 0 and summary["busy_ms"] > 0 and summary["launches"] > 0

@@ -60,7 +60,7 @@ import tyro
 import yaml
 from tqdm import tqdm
 
-from envs import EnvError, auto_num_workers, check_env_options, make_env, resolve_env
+from envs import EnvError, auto_num_workers, check_env_options, make_env, resolve_env, user_cache_dir
 
 ALGORITHM = "fast_sac"
 # The "algorithm" tag each of the three scripts writes into its checkpoints, and the script.
@@ -119,6 +119,9 @@ class Args:
     """bf16 autocast; auto: on for CUDA, off for CPU"""
     compile_mode: Literal["default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"]
     """torch.compile mode on CUDA ("reduce-overhead" captures CUDA graphs; "default" does not)"""
+    overlap: bool
+    """run each iteration's updates while its env step runs (on CUDA, on a stream of their own): they
+    learn from the buffer as it was before that step, whose transition goes in after them"""
     wandb_project: str | None
     """also log to this Weights & Biases project (needs wandb installed)"""
 
@@ -1307,10 +1310,39 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     update_critic, update_actor = agent.update_critic, agent.update_actor
     policy = agent.explore
     if args.compile == "on" or (args.compile == "auto" and on_cuda):
+        # TorchInductor's compiled graphs are kept beside JAX's compilations, so that a machine's
+        # later runs load them; a TORCHINDUCTOR_CACHE_DIR the user set wins, and
+        # TORCHINDUCTOR_FX_GRAPH_CACHE=0 TORCHINDUCTOR_AUTOGRAD_CACHE=0 turn caching off.
+        os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", user_cache_dir("inductor"))
         mode = args.compile_mode if on_cuda else None
         update_critic = torch.compile(update_critic, mode=mode)
         update_actor = torch.compile(update_actor, mode=mode)
         policy = torch.compile(policy, mode=mode)
+    # --overlap: the card runs an iteration's updates while the simulator steps (JAX's kernels, or
+    # CPU workers while the host waits), on a stream of their own so that the env step, which waits
+    # for the default stream's actions, does not also wait for them. Safe because the update stream
+    # first waits for all the default stream did (the last insert, the normaliser update, this
+    # policy call), the env step reads only the actions, and the default stream waits for the
+    # updates before the insert and the next policy call, which read or write what they touch.
+    update_stream = torch.cuda.Stream(device) if args.overlap and on_cuda else None
+
+    def run_updates() -> None:
+        """num_updates critic updates (and every policy_frequency-th, an actor update), queued on
+        update_stream where there is one; nothing here waits for the device."""
+        if update_stream is not None:
+            update_stream.wait_stream(torch.cuda.current_stream(device))
+        with torch.cuda.stream(update_stream) if update_stream is not None else contextlib.nullcontext():
+            for _ in range(args.num_updates):
+                batch = buffer.sample(args.batch_size, args.num_steps, args.gamma)
+                if on_cuda:
+                    torch.compiler.cudagraph_mark_step_begin()
+                # clone: CUDA-graph outputs are overwritten by the next replay
+                update_metrics.update({k: v.clone() for k, v in update_critic(batch).items()})
+                counters["updates"] += 1
+                if counters["updates"] % args.policy_frequency == 0:
+                    update_metrics.update({k: v.clone() for k, v in update_actor(batch).items()})
+                agent.soft_update()
+            agent.set_learning_rates(counters["iteration"] / total_iterations)
 
     run_dir = Path(args.out) if args.out else (
         run_dir_of(args.resume) if args.resume
@@ -1385,7 +1417,12 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
                     agent.obs_norm.update(obs)
                     agent.critic_obs_norm.update(critic_obs)
                 actions = policy(agent.normalize(obs, critic_obs)[0])
+            updating = iteration >= first_update_iteration
+            if updating and args.overlap:  # from the buffer as it is before this step
+                run_updates()
             next_obs, rewards, dones, infos = envs.step(actions)
+            if update_stream is not None:
+                torch.cuda.current_stream(device).wait_stream(update_stream)
             buffer.extend(obs, critic_obs, actions, rewards, dones, infos["time_outs"],
                           infos["final_obs"], infos["final_critic_obs"])
             if args.reward_normalization:
@@ -1395,18 +1432,8 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
             episode_count += dones.sum()
             obs, critic_obs = next_obs, infos["critic_obs"]
 
-            if iteration >= first_update_iteration:
-                for _ in range(args.num_updates):
-                    batch = buffer.sample(args.batch_size, args.num_steps, args.gamma)
-                    if on_cuda:
-                        torch.compiler.cudagraph_mark_step_begin()
-                    # clone: CUDA-graph outputs are overwritten by the next replay
-                    update_metrics.update({k: v.clone() for k, v in update_critic(batch).items()})
-                    counters["updates"] += 1
-                    if counters["updates"] % args.policy_frequency == 0:
-                        update_metrics.update({k: v.clone() for k, v in update_actor(batch).items()})
-                    agent.soft_update()
-                agent.set_learning_rates(iteration / total_iterations)
+            if updating and not args.overlap:  # from the buffer with this step's transition in it
+                run_updates()
             counters["iteration"] = iteration = iteration + 1
             progress.update(args.num_envs)
             interval_iterations += 1

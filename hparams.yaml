@@ -68,6 +68,7 @@ defaults:
     noise_clip: 0.5
     use_target_actor: false
   fast_sac:                      # fast_sac.py's Args documents each; why these values: its docstrings
+    overlap: true
     batch_size: 32768
     buffer_size: 51200           # per env: replay holds buffer_size x num_envs transitions
     learning_starts: 10

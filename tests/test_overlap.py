@@ -1,12 +1,16 @@
-"""--overlap runs each iteration's updates before its env step, so they learn from the replay buffer as
-it was before that step. Checked, bit for bit on the CPU, against a run with it off whose every
-insert is held back by one iteration: the two runs must take the same actions, store the same
-transitions and end with the same networks and optimiser states."""
+"""--overlap (fast_td3.py, fast_sac.py) runs each iteration's updates before its env step, so they
+learn from the replay buffer as it was before that step. Checked, bit for bit on the CPU, against a
+run with it off whose every insert is held back by one iteration: the two runs must take the same
+actions, store the same transitions and end with the same networks and optimiser states."""
 
 import pytest
 import torch
 
+import fast_sac
 import fast_td3
+
+MODULES = [pytest.param(fast_td3, id="fast_td3"), pytest.param(fast_sac, id="fast_sac")]
+BUFFERS = {module: module.ReplayBuffer for module in (fast_td3, fast_sac)}  # before any test patches them
 
 TINY = ["--env", "Pendulum-v1", "--device", "cpu", "--seed", "3", "--num-envs", "2", "--num-workers", "1",
         "--num-eval-envs", "1", "--total-steps", "60", "--batch-size", "16", "--buffer-size", "100",
@@ -15,33 +19,32 @@ TINY = ["--env", "Pendulum-v1", "--device", "cpu", "--seed", "3", "--num-envs", 
         "--save-interval", "0", "--save-buffer", "always"]
 
 
-def run(tmp_path, monkeypatch, name, overlap, buffer_class=fast_td3.ReplayBuffer):
+def run(tmp_path, monkeypatch, module, name, overlap, held_back=False):
     """Trains TINY; returns the final checkpoint, its replay buffer and, per sample() call, how many
     steps of each env the buffer held."""
     seen = []
 
-    class Recorded(buffer_class):
+    class Recorded(BUFFERS[module]):
+        pending = None
+
+        def extend(self, *transition):
+            if not held_back:
+                return super().extend(*transition)
+            # each insert lands one iteration late, just before the next one: what --overlap promises
+            if self.pending is not None:
+                super().extend(*self.pending)
+            self.pending = [tensor.clone() for tensor in transition]
+
         def sample(self, *args, **kwargs):
             seen.append(self.steps_written)
             return super().sample(*args, **kwargs)
 
-    monkeypatch.setattr(fast_td3, "ReplayBuffer", Recorded)
+    monkeypatch.setattr(module, "ReplayBuffer", Recorded)
     out = tmp_path / name
-    fast_td3.main([*TINY, "--overlap" if overlap else "--no-overlap", "--out", str(out)])
+    module.main([*TINY, "--overlap" if overlap else "--no-overlap", "--out", str(out)])
     checkpoint = torch.load(out / "checkpoints" / "final.pt", weights_only=False)
     buffer = torch.load(out / "checkpoints" / "final.buffer", weights_only=False)
     return checkpoint, buffer, seen
-
-
-class HeldBack(fast_td3.ReplayBuffer):
-    """Each insert lands one iteration late, just before the next one: what --overlap promises."""
-
-    pending = None
-
-    def extend(self, *transition):
-        if self.pending is not None:
-            super().extend(*self.pending)
-        self.pending = [tensor.clone() for tensor in transition]
 
 
 def assert_same_tensors(ours, reference, where=""):
@@ -59,10 +62,11 @@ def assert_same_tensors(ours, reference, where=""):
         assert ours == reference, where
 
 
-def test_overlap_is_the_serial_run_with_each_insert_one_set_of_updates_later(tmp_path, monkeypatch):
-    overlapped, overlapped_buffer, overlapped_seen = run(tmp_path, monkeypatch, "on", overlap=True)
-    reference, reference_buffer, reference_seen = run(tmp_path, monkeypatch, "held", False, HeldBack)
-    serial, _, serial_seen = run(tmp_path, monkeypatch, "off", overlap=False)
+@pytest.mark.parametrize("module", MODULES)
+def test_overlap_is_the_serial_run_with_each_insert_one_set_of_updates_later(tmp_path, monkeypatch, module):
+    overlapped, overlapped_buffer, overlapped_seen = run(tmp_path, monkeypatch, module, "on", overlap=True)
+    reference, reference_buffer, reference_seen = run(tmp_path, monkeypatch, module, "held", False, held_back=True)
+    serial, _, serial_seen = run(tmp_path, monkeypatch, module, "off", overlap=False)
 
     iterations = 30
     # updates from iteration learning_starts (2) on, num_updates (2) each: with the overlap the updates
@@ -77,7 +81,7 @@ def test_overlap_is_the_serial_run_with_each_insert_one_set_of_updates_later(tmp
     # the same transitions (the held-back run never wrote its last one)
     assert overlapped_buffer["steps_written"] == iterations
     assert reference_buffer["steps_written"] == iterations - 1
-    for key in fast_td3.ReplayBuffer.FIELDS:
+    for key in module.ReplayBuffer.FIELDS:
         assert torch.equal(overlapped_buffer[key][:, : iterations - 1], reference_buffer[key]), key
 
     # and the order matters here: the serial run learned from other batches and ended elsewhere

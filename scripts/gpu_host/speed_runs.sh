@@ -1,0 +1,85 @@
+#!/bin/bash
+# The GPU-host measurements of the speed work, one after another on one machine (one GPU):
+#   1. startup, cold: fast_td3.py on T1JoystickFlat with empty compilation caches, until its first
+#      metrics row after the first updates (--log-interval 20; updates start at iteration 10);
+#   2. scripts/benchmark.py at 1024 envs (--profile) and at 4096 envs (--buffer-size 2560);
+#   3. fast_td3.py on T1JoystickFlat for MAXT s of wall_time_s with the caches now warm (its
+#      startup is the warm figure);
+#   4. ppo_baseline.py on T1JoystickFlat for MAXT s (PPO=0 skips it).
+#
+#   bash scripts/gpu_host/speed_runs.sh WAIT_S
+# starts the queue once per machine (under setsid, so it outlives the command), then copies what
+# it has made to $OUT every 20 s for up to WAIT_S seconds (default 240): startup.txt, the
+# benchmark JSON files, the runs' metrics.csv and logs.tgz (logs' tails, configs, GPU use).
+# Exit status 0: all finished; 3: still running (call again on the same machine). Run it from the
+# repository root with the wheels in .whl/ and the Menagerie stand-in in menagerie/
+# (scripts/gpu_host_env.sh). Overrides: MAXT (600), TD3_EVAL (2000 iterations), PPO_EVAL (90), PPO,
+# TD3_EXTRA, PPO_EXTRA (more flags).
+STATE=/tmp/speed_runs; RUNS=runs/speed_runs
+export MAXT TD3_EVAL PPO_EVAL PPO TD3_EXTRA PPO_EXTRA
+
+first_row_after() {  # seconds from $1 (epoch) until $2 has a data row; waits for pid $3
+  while kill -0 "$3" 2>/dev/null; do
+    [ -f "$2" ] && [ "$(wc -l < "$2")" -ge 2 ] && { echo "$(( $(date +%s%N) / 1000000 - $1 ))"; return; }
+    sleep 0.2
+  done
+  echo "none"
+}
+
+if [ "$1" = --drive ]; then
+  source scripts/gpu_host_env.sh || { echo "setup failed" > $STATE/done; exit 1; }
+  T1="--env T1JoystickFlat --save-buffer never"
+  # 1. cold start: caches of their own, empty
+  t0=$(( $(date +%s%N) / 1000000 ))
+  JAX_COMPILATION_CACHE_DIR=$STATE/cold/jax TORCHINDUCTOR_CACHE_DIR=$STATE/cold/inductor \
+    python3 fast_td3.py $T1 --out $RUNS/cold --total-steps $((1024 * 60)) --eval-interval 0 \
+    --log-interval 20 --save-interval 0 > $STATE/cold.log 2>&1 &
+  pid=$!
+  echo "cold_first_row_ms $(first_row_after $t0 $RUNS/cold/metrics.csv $pid)" >> $STATE/startup.txt
+  kill -TERM $pid 2>/dev/null; wait  # the figure is taken: no final evaluation
+  # 2. the benchmarks (they fill the warm caches of .cache/ for the run below)
+  python3 scripts/benchmark.py --env T1JoystickFlatTerrain --num-envs 1024 --profile \
+    --out $STATE/bench_1024.json > $STATE/bench_1024.log 2>&1
+  python3 scripts/benchmark.py --env T1JoystickFlatTerrain --num-envs 4096 --out $STATE/bench_4096.json \
+    -- --buffer-size 2560 > $STATE/bench_4096.log 2>&1
+  # 3. ten minutes of FastTD3, caches warm
+  t0=$(( $(date +%s%N) / 1000000 ))
+  python3 fast_td3.py $T1 --out $RUNS/td3 --max-wall-time-s "${MAXT:-600}" --eval-interval "${TD3_EVAL:-2000}" \
+    --log-interval 250 --save-interval 2000 $TD3_EXTRA > $STATE/td3.log 2>&1 &
+  echo "warm_first_row_ms $(first_row_after $t0 $RUNS/td3/metrics.csv $!)" >> $STATE/startup.txt
+  wait
+  # 4. ten minutes of PPO
+  if [ "${PPO:-1}" = 1 ]; then
+    python3 ppo_baseline.py --env T1JoystickFlat --out $RUNS/ppo --max-wall-time-s "${MAXT:-600}" \
+      --eval-interval "${PPO_EVAL:-90}" $PPO_EXTRA > $STATE/ppo.log 2>&1
+  fi
+  echo finished > $STATE/done
+  exit 0
+fi
+
+WAIT=${1:-240}; T0=$(date +%s); OUT=${OUT:-/tmp/speed_runs_out}
+mkdir -p "$OUT" $STATE $RUNS
+if [ ! -f $STATE/started ]; then
+  date -u +%FT%TZ > $STATE/started
+  { nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv; nproc; } > $STATE/machine.txt 2>&1
+  setsid nohup bash "$0" --drive > $STATE/driver.log 2>&1 < /dev/null &
+  (while [ ! -f $STATE/done ]; do nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used \
+     --format=csv,noheader >> $STATE/gpu_util.csv 2>/dev/null; sleep 10; done) > /dev/null 2>&1 &
+  disown -a
+fi
+while :; do
+  for file in startup.txt bench_1024.json bench_4096.json; do [ -f $STATE/$file ] && cp $STATE/$file "$OUT/"; done
+  for name in td3 ppo; do [ -f $RUNS/$name/metrics.csv ] && cp $RUNS/$name/metrics.csv "$OUT/${name}_metrics.csv"; done
+  for log in $STATE/*.log; do tail -c 20000 "$log" > "${log%.log}.tail"; done
+  tar czf "$OUT/logs.tgz" --exclude='*.log' --exclude=cold -C / "${STATE#/}" \
+    $(ls -d "$PWD"/$RUNS/*/config.yaml 2>/dev/null | sed 's|^/||') 2>/dev/null
+  if [ -f $STATE/done ]; then
+    echo "all finished: $(cat $STATE/done)"; cat $STATE/startup.txt
+    exit 0
+  fi
+  [ $(( $(date +%s) - T0 )) -ge "$WAIT" ] && break
+  sleep 20
+done
+echo "still running after $WAIT s"; cat $STATE/startup.txt 2>/dev/null
+for log in $STATE/*.log; do echo "== $log"; tail -c 400 "$log" | grep -v Warning; echo; done
+exit 3

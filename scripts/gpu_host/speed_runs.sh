@@ -13,10 +13,10 @@
 # benchmark JSON files, the runs' metrics.csv and logs.tgz (logs' tails, configs, GPU use).
 # Exit status 0: all finished; 3: still running (call again on the same machine). Run it from the
 # repository root with the wheels in .whl/ and the Menagerie stand-in in menagerie/
-# (scripts/gpu_host_env.sh). Overrides: MAXT (600), TD3_EVAL (2000 iterations), PPO_EVAL (90), PPO,
+# (scripts/gpu_host_env.sh). Overrides: MAXT (600), TD3_EVAL (2000 iterations), PPO_EVAL (90), PPO, COLD,
 # TD3_EXTRA, PPO_EXTRA (more flags).
 STATE=/tmp/speed_runs; RUNS=runs/speed_runs
-export MAXT TD3_EVAL PPO_EVAL PPO TD3_EXTRA PPO_EXTRA
+export MAXT TD3_EVAL PPO_EVAL PPO COLD TD3_EXTRA PPO_EXTRA
 
 first_row_after() {  # seconds from $1 (epoch) until $2 has a data row; waits for pid $3
   while kill -0 "$3" 2>/dev/null; do
@@ -29,7 +29,8 @@ first_row_after() {  # seconds from $1 (epoch) until $2 has a data row; waits fo
 if [ "$1" = --drive ]; then
   source scripts/gpu_host_env.sh || { echo "setup failed" > $STATE/done; exit 1; }
   T1="--env T1JoystickFlat --save-buffer never"
-  # 1. cold start: caches of their own, empty
+  # 1. cold start: caches of their own, empty (COLD=0 skips it)
+  [ "${COLD:-1}" = 1 ] && {
   t0=$(( $(date +%s%N) / 1000000 ))
   JAX_COMPILATION_CACHE_DIR=$STATE/cold/jax TORCHINDUCTOR_CACHE_DIR=$STATE/cold/inductor \
     python3 fast_td3.py $T1 --out $RUNS/cold --total-steps $((1024 * 60)) --eval-interval 0 \
@@ -37,6 +38,7 @@ if [ "$1" = --drive ]; then
   pid=$!
   echo "cold_first_row_ms $(first_row_after $t0 $RUNS/cold/metrics.csv $pid)" >> $STATE/startup.txt
   kill -TERM $pid 2>/dev/null; wait  # the figure is taken: no final evaluation
+  }
   # 2. the benchmarks (they fill the warm caches of .cache/ for the run below)
   python3 scripts/benchmark.py --env T1JoystickFlatTerrain --num-envs 1024 --profile \
     --out $STATE/bench_1024.json > $STATE/bench_1024.log 2>&1

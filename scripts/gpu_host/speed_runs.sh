@@ -49,7 +49,8 @@ if [ "$1" = --drive ]; then
   python3 fast_td3.py $T1 --out $RUNS/td3 --max-wall-time-s "${MAXT:-600}" --eval-interval "${TD3_EVAL:-2000}" \
     --log-interval 250 --save-interval 2000 $TD3_EXTRA > $STATE/td3.log 2>&1 &
   echo "warm_first_row_ms $(first_row_after $t0 $RUNS/td3/metrics.csv $!)" >> $STATE/startup.txt
-  wait
+  wait $! || python3 fast_td3.py $T1 --out $RUNS/td3_serial --no-overlap --max-wall-time-s "${MAXT:-600}" \
+    --eval-interval "${TD3_EVAL:-2000}" --log-interval 250 --save-interval 2000 $TD3_EXTRA > $STATE/td3_serial.log 2>&1
   # 4. ten minutes of PPO
   if [ "${PPO:-1}" = 1 ]; then
     python3 ppo_baseline.py --env T1JoystickFlat --out $RUNS/ppo --max-wall-time-s "${MAXT:-600}" \
@@ -71,7 +72,7 @@ if [ ! -f $STATE/started ]; then
 fi
 while :; do
   for file in startup.txt bench_1024.json bench_4096.json; do [ -f $STATE/$file ] && cp $STATE/$file "$OUT/"; done
-  for name in td3 ppo; do [ -f $RUNS/$name/metrics.csv ] && cp $RUNS/$name/metrics.csv "$OUT/${name}_metrics.csv"; done
+  for name in td3 td3_serial ppo; do [ -f $RUNS/$name/metrics.csv ] && cp $RUNS/$name/metrics.csv "$OUT/${name}_metrics.csv"; done
   for log in $STATE/*.log; do tail -c 20000 "$log" > "${log%.log}.tail"; done
   tar czf "$OUT/logs.tgz" --exclude='*.log' --exclude=cold -C / "${STATE#/}" \
     $(ls -d "$PWD"/$RUNS/*/config.yaml 2>/dev/null | sed 's|^/||') 2>/dev/null

@@ -51,6 +51,17 @@ if [ "$1" = --drive ]; then
   echo "warm_first_row_ms $(first_row_after $t0 $RUNS/td3/metrics.csv $!)" >> $STATE/startup.txt
   wait $! || python3 fast_td3.py $T1 --out $RUNS/td3_serial --no-overlap --max-wall-time-s "${MAXT:-600}" \
     --eval-interval "${TD3_EVAL:-2000}" --log-interval 250 --save-interval 2000 $TD3_EXTRA > $STATE/td3_serial.log 2>&1
+  # the trained actor and its observation normaliser alone (a few MB: whole checkpoints are too big
+  # to bring back), for export and sim-to-sim checks elsewhere
+  python3 - $RUNS/td3*/checkpoints/final.pt <<'PY' > $STATE/policy.log 2>&1
+import sys, torch
+checkpoint = torch.load(sys.argv[-1], map_location="cpu", weights_only=False)
+modules = checkpoint["agent"]["modules"]
+keep = {k: v for k, v in modules.items() if k.startswith(("actor.", "obs_norm."))}
+torch.save({"algorithm": checkpoint["algorithm"], "config": checkpoint["config"], "counters": checkpoint["counters"],
+            "modules": keep}, "/tmp/speed_runs/td3_policy.pt")
+print("saved", sum(v.numel() for v in keep.values()), "numbers")
+PY
   # 4. ten minutes of PPO
   if [ "${PPO:-1}" = 1 ]; then
     python3 ppo_baseline.py --env T1JoystickFlat --out $RUNS/ppo --max-wall-time-s "${MAXT:-600}" \
@@ -71,7 +82,7 @@ if [ ! -f $STATE/started ]; then
   disown -a
 fi
 while :; do
-  for file in startup.txt bench_1024.json bench_4096.json; do [ -f $STATE/$file ] && cp $STATE/$file "$OUT/"; done
+  for file in startup.txt bench_1024.json bench_4096.json td3_policy.pt; do [ -f $STATE/$file ] && cp $STATE/$file "$OUT/"; done
   for name in td3 td3_serial ppo; do [ -f $RUNS/$name/metrics.csv ] && cp $RUNS/$name/metrics.csv "$OUT/${name}_metrics.csv"; done
   for log in $STATE/*.log; do tail -c 20000 "$log" > "${log%.log}.tail"; done
   tar czf "$OUT/logs.tgz" --exclude='*.log' --exclude=cold -C / "${STATE#/}" \

@@ -2,11 +2,11 @@
 # The GPU-host measurements of the speed work, one after another on one machine (one GPU):
 #   1. startup, cold: fast_td3.py on T1JoystickFlat with empty compilation caches, until its first
 #      metrics row after the first updates (--log-interval 20; updates start at iteration 10);
-#   2. scripts/benchmark.py at 1024 envs (--profile);
+#   2. scripts/benchmark.py at 1024 envs (--profile), then at 4096 envs (--buffer-size 2560;
+#      BENCH_4096=0 skips it);
 #   3. fast_td3.py on T1JoystickFlat for MAXT s of wall_time_s with the caches now warm (its
 #      startup is the warm figure);
-#   4. scripts/benchmark.py at 4096 envs (--buffer-size 2560; BENCH_4096=0 skips it);
-#   5. ppo_baseline.py on T1JoystickFlat for MAXT s (PPO=0 skips it).
+#   4. ppo_baseline.py on T1JoystickFlat for MAXT s (PPO=0 skips it).
 #
 #   bash scripts/gpu_host/speed_runs.sh WAIT_S
 # starts the queue once per machine (under setsid, so it outlives the command), then copies what
@@ -43,6 +43,8 @@ if [ "$1" = --drive ]; then
   # 2. the benchmark (it fills the warm caches of .cache/ for the run below)
   python3 scripts/benchmark.py --env T1JoystickFlatTerrain --num-envs 1024 --profile \
     --out $STATE/bench_1024.json > $STATE/bench_1024.log 2>&1
+  [ "${BENCH_4096:-1}" = 1 ] && python3 scripts/benchmark.py --env T1JoystickFlatTerrain --num-envs 4096 --out $STATE/bench_4096.json \
+    -- --buffer-size 2560 > $STATE/bench_4096.log 2>&1
   # 3. ten minutes of FastTD3, caches warm
   t0=$(( $(date +%s%N) / 1000000 ))
   python3 fast_td3.py $T1 --out $RUNS/td3 --max-wall-time-s "${MAXT:-600}" --eval-interval "${TD3_EVAL:-2000}" \
@@ -61,9 +63,7 @@ torch.save({"algorithm": checkpoint["algorithm"], "config": checkpoint["config"]
             "modules": keep}, "/tmp/speed_runs/td3_policy.pt")
 print("saved", sum(v.numel() for v in keep.values()), "numbers")
 PY
-  [ "${BENCH_4096:-1}" = 1 ] && python3 scripts/benchmark.py --env T1JoystickFlatTerrain --num-envs 4096 --out $STATE/bench_4096.json \
-    -- --buffer-size 2560 > $STATE/bench_4096.log 2>&1
-  # 5. ten minutes of PPO
+  # 4. ten minutes of PPO
   if [ "${PPO:-1}" = 1 ]; then
     python3 ppo_baseline.py --env T1JoystickFlat --out $RUNS/ppo --max-wall-time-s "${MAXT:-600}" \
       --eval-interval "${PPO_EVAL:-90}" $PPO_EXTRA > $STATE/ppo.log 2>&1

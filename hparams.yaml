@@ -10,7 +10,7 @@
 # Units: an *iteration* is one step of every env followed by the script's gradient updates.
 # total_steps counts environment steps summed over all envs (= iterations x num_envs); intervals
 # and learning_starts count iterations, as in the FastTD3 report, so that they do not change when
-# num_envs does. Tuned values: ../shared/reference/HPARAMS.md (the FastTD3 report's release).
+# num_envs does. Tuned values: the FastTD3 report's and its public release's (github.com/younggyoseo/FastTD3).
 
 defaults:
   seed: 1

@@ -1,12 +1,12 @@
 """Put runs' evaluation curves next to the FastTD3 report's, and read both off at given times.
 
-    python scripts/plot_curves.py --reference ../shared/reference/paper_curves/playground_result.json \
-        --task T1JoystickFlatTerrain --run FastTD3=runs/t1/metrics.csv --run PPO=runs/t1_ppo/metrics.csv \
-        --at 300 600 --out t1.png
+    python scripts/plot_curves.py --task T1JoystickFlat --run FastTD3=runs/t1/metrics.csv \
+        --run PPO=runs/t1_ppo/metrics.csv --at 300 600 --out t1.png
 
 ``--reference`` is one of the report's curve files (``{task: {algorithm: curve}}``, or ``{task:
 curve}`` for a single algorithm as in humanoidbench_result.json; a curve holds ``time``,
-``env_step``, ``return`` and optionally ``return_min``/``return_max``). ``--task`` is the file's
+``env_step``, ``return`` and optionally ``return_min``/``return_max``); by default, the file of
+reference/paper_curves/ (the report's release, shipped here) that has ``--task``. ``--task`` is the file's
 name for the task or the name a script trains it under (T1JoystickFlat, h1hand-walk-v0;
 HBLike-H1Walk-v0 is read against the report's h1hand_walk). Each ``--run`` is a metrics.csv of
 fast_td3.py, fast_sac.py or ppo_baseline.py; only its rows with an evaluation count, and a run
@@ -28,6 +28,9 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+
+# The report's released curve files (reference/README.md), --reference's default.
+REFERENCE = Path(__file__).resolve().parents[1] / "reference" / "paper_curves"
 
 # (column in metrics.csv, key in the report's curves, axis label)
 AXES = {"time": ("wall_time_s", "time", "wall-clock time (s)"), "steps": ("env_steps", "env_step", "environment steps")}
@@ -57,6 +60,15 @@ def report_task(task: str, report_tasks: typing.Iterable[str]) -> str | None:
     if match := re.fullmatch(r"HBLike-H1(\w+)-v\d+", task):
         candidates.append(f"h1hand_{match[1].lower()}")
     return next((name for name in candidates if name in report_tasks), None)
+
+
+def default_reference(task: str) -> Path | None:
+    """The file of reference/paper_curves/ that has a curve of ``task`` (:func:`report_task`), or None."""
+    for path in sorted(REFERENCE.glob("*.json")):
+        with open(path) as f:
+            if report_task(task, json.load(f)) is not None:
+                return path
+    return None
 
 
 def run_task(metrics: Path) -> str | None:
@@ -145,7 +157,9 @@ def read_off(curve: dict[str, list[float]], key: str, x: float) -> float:
 def main(argv: list[str] | None = None) -> dict[str, list[float]]:
     parser = argparse.ArgumentParser(prog="plot_curves.py", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--reference", type=Path, required=True, help="one of the report's paper_curves/*.json")
+    parser.add_argument("--reference", type=Path, default=None,
+                        help="one of the report's paper_curves/*.json (default: the one in reference/paper_curves/ "
+                             "that has --task)")
     parser.add_argument("--task", required=True,
                         help="the task's name in that file, or a script's (T1JoystickFlat, HBLike-H1Walk-v0, ...)")
     parser.add_argument("--run", action="append", default=[], metavar="LABEL=METRICS_CSV",
@@ -175,6 +189,10 @@ def main(argv: list[str] | None = None) -> dict[str, list[float]]:
         if args.out.is_dir():
             parser.error(f"--out {args.out} is a directory; pass a file name, for example {args.out / 'curves.png'}")
 
+    if args.reference is None:
+        args.reference = default_reference(args.task)
+        if args.reference is None:
+            parser.error(f"no file in {REFERENCE} has a curve of {args.task!r}; pass --reference FILE")
     _, key, label = AXES[args.x]
     task, report = reference_curves(args.reference, args.task)
     curves = {f"report: {name}": curve for name, curve in report.items()}

@@ -2,7 +2,7 @@
 next to the FastTD3 report's curves.
 
     python scripts/reproduce.py --env T1JoystickFlat --budget-s 1200 --out runs/t1_repro \\
-        --scripts fast_td3 ppo_baseline --reference ../shared/reference/paper_curves/playground_result.json
+        --scripts fast_td3 ppo_baseline
 
 Each script runs in ``OUT/<script>`` with ``--max-wall-time-s BUDGET`` (its ``wall_time_s`` clock:
 compiles count, evaluations do not), one after the other. Run the same command again after an
@@ -15,8 +15,9 @@ stops (exit status 0); reproduce then stops too, with the status a shell gives a
 signal stopped (128 + its number: 143, 130). A script that fails stops it with the script's
 status. Flags after ``--`` go to every script, when it starts and when it resumes (they must be
 flags all of them know, for example ``--seed 2``; a resumed script refuses those it cannot change).
-With ``--reference``, writes ``OUT/curves.png`` and prints every curve read off at the ``--at``
-times (see scripts/plot_curves.py).
+Then it writes ``OUT/curves.png`` and prints every curve read off at the ``--at`` times (see
+scripts/plot_curves.py), against ``--reference``: by default the report's curve file in
+reference/paper_curves/ that has the task (none has, for example, gymnasium tasks: then no plot).
 """
 
 from __future__ import annotations
@@ -140,7 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="one run directory per script goes in here")
     parser.add_argument("--scripts", nargs="+", choices=SCRIPTS, default=["fast_td3", "ppo_baseline"],
                         help="the scripts to run, one after the other (default: fast_td3 ppo_baseline)")
-    parser.add_argument("--reference", type=Path, default=None, help="one of the report's paper_curves/*.json")
+    parser.add_argument("--reference", type=Path, default=None,
+                        help="one of the report's paper_curves/*.json (default: the one in reference/paper_curves/ "
+                             "that has the task; none has it: no plot)")
     parser.add_argument("--task", default=None,
                         help="the task's name in --reference (default: --env, read as plot_curves.py --task reads it)")
     parser.add_argument("--at", type=float, nargs="*", default=None,
@@ -157,11 +160,18 @@ def main(argv: list[str] | None = None) -> int:
     except EnvError as error:
         parser.error(str(error))
     task = args.task or env
-    plot_curves = None
-    if args.reference is not None:
-        plot_curves = load_script("plot_curves")
+    plot_curves = load_script("plot_curves")
+    reference = args.reference
+    if reference is None:  # the report's curves shipped in reference/paper_curves/, where one has the task
+        reference = plot_curves.default_reference(task)
+        if reference is None:
+            print(f"reproduce: no plot: {plot_curves.REFERENCE} has no curve of {task} (pass --reference FILE)")
+        elif importlib.util.find_spec("matplotlib") is None:
+            print(f"reproduce: no plot against {reference}: that needs matplotlib (pip install -e '.[plots]')")
+            reference = None
+    if reference is not None:
         try:
-            plot_curves.reference_curves(args.reference, task)
+            plot_curves.reference_curves(reference, task)
         except SystemExit as stop:  # its message, under this script's name
             parser.error(str(stop.code).removeprefix("plot_curves.py: error: "))
         if importlib.util.find_spec("matplotlib") is None:
@@ -215,10 +225,10 @@ def main(argv: list[str] | None = None) -> int:
                   "command again (finished scripts are skipped)")
             return status
 
-    if plot_curves is not None:
+    if reference is not None:
         runs = [f"{LABELS[s]} (here)={args.out / s / 'metrics.csv'}" for s in args.scripts]
         at = args.at if args.at is not None else [args.budget_s / 2, args.budget_s]
-        plot_curves.main(["--reference", str(args.reference), "--task", task, *[f"--run={r}" for r in runs],
+        plot_curves.main(["--reference", str(reference), "--task", task, *[f"--run={r}" for r in runs],
                           "--at", *map(str, at), "--out", str(args.out / "curves.png")])
     return 0
 

@@ -144,3 +144,18 @@ def test_repeated_labels_and_an_unwritable_image_are_refused_before_reading(file
         with pytest.raises(SystemExit):
             plot_curves.main(["--reference", str(tmp_path / "never_read.json"), "--task", "Task", *argv])
         assert message in capsys.readouterr().err
+
+
+def test_the_reports_curves_shipped_in_the_repository_are_the_default_reference(capsys):
+    readings = plot_curves.main(["--task", "T1JoystickFlat", "--at", "336.3940926118889", "672.7881852237778"])
+    assert readings["report: FastTD3"] == pytest.approx([17.497735182444256, 23.35838508605957])  # its 2nd, 3rd points
+    assert set(readings) == {"report: FastTD3", "report: PPO"}
+    assert (f"the report's curve of it in {plot_curves.REFERENCE / 'playground_result.json'} is "
+            "T1JoystickFlatTerrain") in capsys.readouterr().out
+    assert plot_curves.default_reference("HBLike-H1Walk-v0") == plot_curves.REFERENCE / "humanoidbench_result.json"
+    assert plot_curves.default_reference("Isaac-Velocity-Flat-G1-v0") == plot_curves.REFERENCE / "isaaclab_result.json"
+    assert plot_curves.default_reference("Pendulum-v1") is None
+    with pytest.raises(SystemExit):
+        plot_curves.main(["--task", "Pendulum-v1", "--at", "0"])
+    assert (f"no file in {plot_curves.REFERENCE} has a curve of 'Pendulum-v1'; pass --reference FILE"
+            in capsys.readouterr().err)

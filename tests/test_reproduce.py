@@ -142,7 +142,11 @@ def test_a_run_without_any_checkpoint_is_moved_aside_and_started_again(tmp_path,
                            "--", *COMMON]) == 0
     (aside,) = out.glob("fast_td3.abandoned-*")
     assert (aside / "metrics.csv").read_text() == "env_steps,wall_time_s\n4,1.0\n"  # kept, untouched
-    assert f"reproduce: fast_td3 has no checkpoint to resume from; moved it to {aside}" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert f"reproduce: fast_td3 has no checkpoint to resume from; moved it to {aside}" in printed
+    # no --reference, and none of the report's curve files shipped in reference/paper_curves/ has the task
+    assert "reproduce: no plot: " in printed and "has no curve of Pendulum-v1 (pass --reference FILE)" in printed
+    assert not (out / "curves.png").exists()
     assert (out / "fast_td3" / "checkpoints" / "final.pt").exists()
 
 
@@ -167,6 +171,10 @@ def test_bad_flags_and_a_task_missing_from_the_reference_stop_before_any_trainin
     assert (f"reproduce.py: error: {out / 'curves.png'} is a directory, where the plot goes; move it aside"
             in capsys.readouterr().err)
     assert sorted(path.name for path in out.iterdir()) == ["curves.png"]
+    # without --reference, the plot is against the shipped curve file that has the task (h1hand_walk for HBLike's)
+    with pytest.raises(SystemExit):
+        reproduce.main(["--env", "HBLike-H1Walk-v0", "--budget-s", "60", "--out", str(out), "--scripts", "fast_td3"])
+    assert f"{out / 'curves.png'} is a directory, where the plot goes" in capsys.readouterr().err
 
 
 def test_a_resumed_run_gets_the_flags_too_and_must_be_of_the_env(tmp_path, capsys):

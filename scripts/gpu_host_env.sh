@@ -1,4 +1,4 @@
-# Source on the offline GPU host (see ../shared/gpu-host/NOTES.md) from the repository root:
+# Source on the offline GPU host (docs/gpu-host.md) from the repository root:
 #   source scripts/gpu_host_env.sh
 # Installs the wheels carried in .whl/ (made here with ../shared/gpu-host/wheels.sh .whl) into
 # /tmp/site, points Menagerie at the carried stand-in (menagerie/), keeps JAX from taking 75% of

@@ -1,6 +1,6 @@
 """Put runs' evaluation curves next to the FastTD3 report's, and read both off at given times.
 
-    python scripts/plot_curves.py --task T1JoystickFlat --run FastTD3=runs/t1/metrics.csv \
+    python scripts/plot_curves.py --task T1JoystickFlat --run FastTD3=runs/t1/metrics.csv \\
         --run PPO=runs/t1_ppo/metrics.csv --at 300 600 --out t1.png
 
 ``--reference`` is one of the report's curve files (``{task: {algorithm: curve}}``, or ``{task:

@@ -73,6 +73,9 @@ NEUTRAL_OPTIONS: dict[str, Any] = {
     "physics_impl": "jax",
     "menagerie_path": None,
     "num_workers": None,  # CPU suites: worker processes (None: auto_num_workers)
+    # Fault injection (tests, fault battery): each env's observation turns NaN at a step with this
+    # probability, before the non-finite check of envs.base's contract ends and resets that env.
+    "nan_injection_rate": 0.0,
 }
 
 
@@ -91,8 +94,8 @@ def _supported_options(canonical: str, suite: str) -> set[str]:
     if suite == "playground":  # one process steps every env on the accelerator: no workers
         return set(NEUTRAL_OPTIONS) - {"num_workers"}
     if canonical.startswith("HBLike-"):  # builds its robot from Menagerie's unitree_h1
-        return {"episode_length", "menagerie_path", "num_workers"}
-    return {"episode_length", "num_workers"}
+        return {"episode_length", "menagerie_path", "num_workers", "nan_injection_rate"}
+    return {"episode_length", "num_workers", "nan_injection_rate"}
 
 
 def auto_num_workers(num_envs: int, at_most: int | None = None) -> int:
@@ -149,6 +152,9 @@ def _checked(name: str, options: dict[str, Any]) -> tuple[str, str, set[str]]:
     episode_length = options.get("episode_length")
     if episode_length is not None and episode_length < 1:
         raise EnvError(f"--episode-length must be positive (or unset for the task's own), got {episode_length}")
+    rate = options.get("nan_injection_rate", 0.0)
+    if not 0.0 <= rate <= 1.0:  # also refuses NaN
+        raise EnvError(f"nan_injection_rate is a probability per env and step, in [0, 1]; got {rate}")
     _check_robot_model(canonical, suite, options)
     return canonical, suite, supported
 
@@ -204,4 +210,5 @@ def make_env(
         render=render,
         make_kwargs=make_kwargs,
         num_workers=options.get("num_workers"),
+        nan_injection_rate=options.get("nan_injection_rate", 0.0),
     )

@@ -33,7 +33,34 @@ suite an env comes from. Shapes, with N = num_envs:
         "episode_length"   int64/float [N]  its length in env steps (the same way)
         "log"              dict[str, float32 tensor [] or [N]]  suite-specific diagnostics
                                         (reward terms, ...). They stay on the device; average
-                                        them only at logging intervals.
+                                        them only at logging intervals. Every suite has
+                                        "nonfinite_resets" (float32 []), see below.
+
+Non-finite steps. MuJoCo, MJX above all, can turn a state NaN (or blow it up to values it then
+treats as broken), and one NaN stored as a final observation makes a critic's target
+``(1 - done) * Q(final_obs)`` = 0 * NaN = NaN for good. So nothing non-finite leaves ``step()``
+(obs, critic_obs, final_obs, final_critic_obs, rewards, episode_return): an env whose observation,
+critic observation or reward comes out of a step NaN or infinite, or whose physics state is broken
+by MuJoCo's own test (a qpos, qvel or qacc entry NaN or beyond mjMAXVAL = 1e10: CPU MuJoCo warns
+"Nan, Inf or huge value in QACC" and silently restarts that simulation from its default pose, MJX
+carries on with the values), is ended at that step as a termination and reset:
+    - dones true, time_outs false: it is never bootstrapped through;
+    - its reward is 0 (the step's own is meaningless; 0 neither rewards nor punishes it, and the
+      termination already costs a task with alive bonuses their future), and its reward terms in
+      "log" are 0 too;
+    - its final_obs and final_critic_obs are its reset observation, the same as obs and critic_obs
+      of that step, rather than zeros: multiplied by done = 1 in the target, they only need to be
+      finite, and a reset observation is also one the task really produces, so it leaves the
+      observation normalisers' statistics (fed final observations) where the task puts them and
+      keeps Q's input in range, where a zero vector can lie many standard deviations out (a
+      humanoid's gravity vector, joint heights and default pose are far from 0);
+    - it restarts from a fresh reset drawn from its own key or seed, like any finished env;
+    - episode_return and episode_length include that step (reward 0) and then restart;
+    - infos["log"]["nonfinite_resets"], float32 [], counts such resets since the env was built
+      (over reset() calls), so the scripts' metrics.csv gets the column ``env/nonfinite_resets``.
+A reset whose own observation is not finite is a broken task, not a fault this handles.
+The option ``nan_injection_rate`` (envs.make_env) makes each env's observation NaN at a step with
+that probability, before this check: fault injection for tests.
 
 ``render() -> np.ndarray``  uint8 [H, W, 3] frame of env 0, for videos; raises
 ``NotImplementedError`` (with a one-line reason) where no renderer is available.

@@ -11,6 +11,10 @@ function rather than in Playground's wrappers, because those drop what the contr
   fresh ``env.reset`` from its own key.
 - Truncation (the episode-length limit) is told apart from termination (the task's ``done``),
   so only truncated episodes are bootstrapped through.
+- An env whose observation or reward turns non-finite, or whose qpos/qvel leaves MuJoCo's bound
+  (:mod:`envs.base`, "Non-finite steps"), is terminated and reset within the same function: MJX
+  steps NaN states on (Playground's T1 sets ``done`` for a NaN qpos/qvel, but that step's
+  observation is NaN), and no suite's task can be trusted to notice.
 
 Observations: a task whose observation is a dict with ``"state"`` (actor) and
 ``"privileged_state"`` (critic) gives asymmetric observations; a task with one array gives the
@@ -244,12 +248,13 @@ def _physics_model(env, mjx_model):
 
 
 class _Carry(NamedTuple):
-    """What one jitted step hands to the next (all leaves batched over envs)."""
+    """What one jitted step hands to the next (leaves batched over envs but the last)."""
 
     env_state: Any  # Playground's mjx_env.State
     reset_key: Any  # per-env PRNG key for the next automatic reset
     episode_steps: Any  # int32, steps taken in the current episode
     episode_return: Any  # float32, reward summed over the current episode
+    nonfinite_resets: Any  # int32 [], envs reset for a non-finite step since the env was built
 
 
 class _Observations(NamedTuple):
@@ -266,9 +271,13 @@ class _StepOutput(NamedTuple):
     episode_return: Any
     episode_length: Any
     metrics: Any  # float32 [N, len(metric_names)]
+    nonfinite_resets: Any  # float32 [], the carry's count, for infos["log"]
 
 
-# (task, config, num_envs, device, Menagerie) -> the env whose compiled reset and step others reuse
+# nan_injection_rate's draws: each env's reset key folded with this (the bytes of "NaN")
+_INJECTION_STREAM = 0x4E614E
+
+# (task, config, num_envs, device, Menagerie, nan_injection_rate) -> the env whose compiled reset and step others reuse
 _COMPILED: weakref.WeakValueDictionary[tuple, PlaygroundVecEnv] = weakref.WeakValueDictionary()
 
 
@@ -288,6 +297,7 @@ class PlaygroundVecEnv(VecEnv):
         tuned_reward: bool = False,
         physics_impl: str = "jax",
         menagerie_path: str | os.PathLike | None = None,
+        nan_injection_rate: float = 0.0,
     ):
         # JAX grabs 75% of the GPU at its first use unless told otherwise, which would starve torch
         # (networks, replay buffer) on the same card. The variable is read when JAX starts its GPU
@@ -300,6 +310,9 @@ class PlaygroundVecEnv(VecEnv):
 
         self.name = name
         self.num_envs = int(num_envs)
+        if not 0.0 <= nan_injection_rate <= 1.0:
+            raise EnvError(f"nan_injection_rate is a probability per env and step, in [0, 1]; got {nan_injection_rate}")
+        self.nan_injection_rate = float(nan_injection_rate)  # a constant of the traced step
         self.device = torch.device(device)
         if self.device.type == "cuda" and self.device.index is None:
             self.device = torch.device("cuda", torch.cuda.current_device())
@@ -379,7 +392,7 @@ class PlaygroundVecEnv(VecEnv):
         # The seed only enters as a key, an argument. Randomised models are per-seed constants
         # inside the functions, so domain randomisation never shares.
         share_key = None if randomizer is not None else (
-            name, str(config), self.num_envs, str(self.jax_device), menagerie_in_use,
+            name, str(config), self.num_envs, str(self.jax_device), menagerie_in_use, self.nan_injection_rate,
         )
         owner = _COMPILED.get(share_key) if share_key is not None else None
         if owner is None:
@@ -437,8 +450,44 @@ class PlaygroundVecEnv(VecEnv):
             reset_key=jax.random.split(later_keys, self.num_envs),
             episode_steps=jnp.zeros(self.num_envs, jnp.int32),
             episode_return=jnp.zeros(self.num_envs, jnp.float32),
+            nonfinite_resets=jnp.zeros((), jnp.int32),  # reset() carries the previous count over
         )
         return next_key, carry, self._split_obs(env_state.obs)
+
+    def _healthy(self, state):
+        """bool [N]: the env's observations (every leaf) and reward are finite, and its qpos and qvel
+        within mjMAXVAL, the bound past which CPU MuJoCo calls a state broken (mj_checkPos,
+        mj_checkVel) and MJX, which checks nothing, would step on. Values that large have no use
+        in any task; they are one or two steps from inf in float32."""
+        import jax
+        import jax.numpy as jnp
+        import mujoco
+
+        healthy = jnp.isfinite(state.reward)
+        for leaf in jax.tree.leaves(state.obs):
+            healthy &= jnp.isfinite(leaf).reshape(self.num_envs, -1).all(axis=1)
+        for name in ("qpos", "qvel"):
+            physics = getattr(state.data, name, None)
+            if physics is not None:  # |NaN| < x is false too
+                healthy &= (jnp.abs(physics) < mujoco.mjMAXVAL).reshape(self.num_envs, -1).all(axis=1)
+        return healthy
+
+    def _inject_nan(self, state, reset_key):
+        """``state`` with the observations of a random nan_injection_rate of the envs set to NaN
+        (fault injection). The draws come from each env's reset key folded with a constant, so the
+        keys of resets, and so every env that is not hit, stay as without injection."""
+        import jax
+        import jax.numpy as jnp
+
+        keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(reset_key, _INJECTION_STREAM)
+        hit = jax.vmap(jax.random.uniform)(keys) < self.nan_injection_rate
+
+        def poison(leaf):
+            if not jnp.issubdtype(leaf.dtype, jnp.floating):
+                return leaf
+            return jnp.where(hit.reshape(hit.shape + (1,) * (leaf.ndim - 1)), jnp.nan, leaf).astype(leaf.dtype)
+
+        return state.replace(obs=jax.tree.map(poison, state.obs))
 
     def _physics_step(self, env_state, actions):
         """One agent step: ``action_repeat`` Playground steps with the same action, rewards summed."""
@@ -466,10 +515,16 @@ class PlaygroundVecEnv(VecEnv):
 
         self._step_trace_count[0] += 1
         stepped = self._physics_step(carry.env_state, jnp.clip(actions, -1.0, 1.0))
+        if self.nan_injection_rate > 0:  # traced only when asked for: the plain step is unchanged
+            stepped = self._inject_nan(stepped, carry.reset_key)
+        # envs.base, "Non-finite steps": a broken env terminates with reward 0 and is reset below;
+        # its final observation becomes that reset's. jnp.where, not arithmetic: 0 * NaN is NaN.
+        healthy = self._healthy(stepped)
+        rewards = jnp.where(healthy, stepped.reward, 0.0).astype(jnp.float32)
 
         episode_steps = carry.episode_steps + 1
-        episode_return = carry.episode_return + stepped.reward
-        terminated = stepped.done > 0.5
+        episode_return = carry.episode_return + rewards
+        terminated = (stepped.done > 0.5) | ~healthy
         reached_limit = episode_steps >= self.max_episode_length
         dones = terminated | reached_limit
         time_outs = reached_limit & ~terminated
@@ -478,32 +533,39 @@ class PlaygroundVecEnv(VecEnv):
         key_pairs = jax.vmap(jax.random.split)(carry.reset_key)
         fresh = self._as_step_types(self._reset_batch(key_pairs[:, 0]))
 
-        def where_done(reset_leaf, stepped_leaf):
-            mask = dones.reshape(dones.shape + (1,) * (stepped_leaf.ndim - 1))
-            return jnp.where(mask, reset_leaf, stepped_leaf)
+        def where(envs):
+            def select(reset_leaf, stepped_leaf):
+                mask = envs.reshape(envs.shape + (1,) * (stepped_leaf.ndim - 1))
+                return jnp.where(mask, reset_leaf, stepped_leaf)
 
-        next_state = jax.tree.map(where_done, fresh, stepped)
+            return select
+
+        next_state = jax.tree.map(where(dones), fresh, stepped)
+        nonfinite_resets = carry.nonfinite_resets + jnp.sum(~healthy, dtype=jnp.int32)
         next_carry = _Carry(
             env_state=next_state,
             reset_key=key_pairs[:, 1],
             episode_steps=jnp.where(dones, 0, episode_steps),
             episode_return=jnp.where(dones, 0.0, episode_return),
+            nonfinite_resets=nonfinite_resets,
         )
         if self.metric_names:
             metrics = jnp.stack(
                 [stepped.metrics[key].astype(jnp.float32) for key in self.metric_names], axis=1
             )
+            metrics = jnp.where(healthy[:, None], metrics, 0.0)
         else:
             metrics = jnp.zeros((self.num_envs, 0), jnp.float32)
         output = _StepOutput(
             obs=self._split_obs(next_state.obs),
-            final_obs=self._split_obs(stepped.obs),
-            rewards=stepped.reward.astype(jnp.float32),
+            final_obs=self._split_obs(jax.tree.map(where(~healthy), fresh.obs, stepped.obs)),
+            rewards=rewards,
             dones=dones,
             time_outs=time_outs,
             episode_return=episode_return,
             episode_length=episode_steps,
             metrics=metrics,
+            nonfinite_resets=nonfinite_resets.astype(jnp.float32),
         )
         return next_carry, output
 
@@ -522,7 +584,10 @@ class PlaygroundVecEnv(VecEnv):
         return self._carry.env_state
 
     def reset(self) -> tuple[torch.Tensor, torch.Tensor]:
+        previous = self._carry
         self._env_key, self._carry, obs = self._jitted_reset(self._env_key)
+        if previous is not None:  # the count runs over resets (the same array type: no new compile)
+            self._carry = self._carry._replace(nonfinite_resets=previous.nonfinite_resets)
         return self._observations_to_torch(obs)
 
     def step(self, actions: torch.Tensor):
@@ -546,7 +611,8 @@ class PlaygroundVecEnv(VecEnv):
             "final_critic_obs": final_critic_obs,
             "episode_return": torch.from_dlpack(out.episode_return),
             "episode_length": torch.from_dlpack(out.episode_length).long(),  # JAX has no int64 here
-            "log": {key: metrics[:, column] for column, key in enumerate(self.metric_names)},
+            "log": {key: metrics[:, column] for column, key in enumerate(self.metric_names)}
+            | {"nonfinite_resets": torch.from_dlpack(out.nonfinite_resets)},
         }
         return obs, torch.from_dlpack(out.rewards), torch.from_dlpack(out.dones), infos
 

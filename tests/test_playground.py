@@ -126,6 +126,7 @@ def test_cartpole_time_limit_matches_raw_playground(cartpole, cartpole_raw_step)
 def test_cartpole_termination_is_not_a_time_out(cartpole):
     """Playground's Cartpole terminates when its state turns NaN; a NaN action does that."""
     cartpole.reset()
+    resets_before = cartpole._carry.nonfinite_resets.item()
     for step in range(1, CARTPOLE_EPISODE + 1):
         actions = torch.zeros(NUM_ENVS, 1)
         if step == 2:
@@ -136,12 +137,15 @@ def test_cartpole_termination_is_not_a_time_out(cartpole):
         if step == 2:
             assert dones.tolist() == [True, False, False, False]
             assert not infos["time_outs"].any()
-            assert infos["final_obs"][0].isnan().any() and obs[0].isfinite().all()
+            # the NaN final observation is replaced by the reset one (tests/test_nonfinite.py)
+            assert torch.equal(infos["final_obs"][0], obs[0]) and obs[0].isfinite().all()
+            assert rewards[0] == 0 and infos["log"]["nonfinite_resets"] == resets_before + 1
             assert infos["episode_length"][0] == 2
     # At the limit: env 0 (restarted at step 2) runs on; env 1 terminated; envs 2, 3 time out.
     assert dones.tolist() == [False, True, True, True]
     assert infos["time_outs"].tolist() == [False, False, True, True]
-    assert obs.isfinite().all()
+    assert obs.isfinite().all() and infos["final_obs"].isfinite().all()
+    assert infos["log"]["nonfinite_resets"] == resets_before + 2
 
 
 def test_actions_of_another_shape_are_refused_before_a_trace(cartpole):

@@ -10,6 +10,11 @@ back as ``terminal_observation``, and the truncation flag as ``TimeLimit.truncat
 the contract's ``final_obs`` and ``time_outs``. Env n is seeded ``seed + n`` however the envs are
 grouped, so ``num_workers`` changes the speed, never the data. Actions in [-1, 1] are mapped
 linearly onto the env's Box.
+
+Non-finite steps (:mod:`envs.base`) are caught where every CPU suite's env is built, in
+:func:`_make_single`: :class:`_EndNonFinite` wraps each env in its worker, ends a broken step as a
+termination with reward 0, so that SB3 resets it like any other, and flags it for
+:meth:`GymVecEnv.step`, which gives it its reset observation as the final one and counts it.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import weakref
 from collections.abc import Callable, Sequence
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import torch
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
@@ -28,7 +34,8 @@ from envs import EnvError, resolve_num_workers
 from envs.base import EpisodeTracker, VecEnv
 
 
-def _make_single(env_id: str, episode_length: int | None, render: bool, make_kwargs: dict) -> Callable[[], gym.Env]:
+def _make_single(env_id: str, episode_length: int | None, render: bool, make_kwargs: dict,
+                 nan_injection_rate: float = 0.0) -> Callable[[], gym.Env]:
     # Resolved here, in the parent: SubprocVecEnv workers start as fresh processes (forkserver or
     # spawn) that have not run the imports registering lazily-registered ids (envs.hblike,
     # humanoid_bench); the EnvSpec carries its entry point, so they need no registry entry.
@@ -42,9 +49,73 @@ def _make_single(env_id: str, episode_length: int | None, render: bool, make_kwa
             kwargs["max_episode_steps"] = episode_length
         env = gym.make(env_spec, **kwargs)
         _require_continuous_actions(env_id, env)
-        return _FrameOrReason(gym.wrappers.FlattenObservation(env))
+        return _FrameOrReason(_EndNonFinite(gym.wrappers.FlattenObservation(env), nan_injection_rate))
 
     return thunk
+
+
+# the info key of a step that _EndNonFinite ended
+NONFINITE = "nonfinite_reset"
+# MuJoCo's own test of a broken state (mj_checkPos, mj_checkVel, mj_checkAcc: NaN, inf or beyond
+# mjMAXVAL = 1e10); each warns "Nan, Inf or huge value in ..." and counts here
+_BAD_STATE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                       mujoco.mjtWarning.mjWARN_BADQACC)
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def _is_log_value(value) -> bool:
+    """A numeric per-step info entry (a reward term and the like): one of the contract's "log" entries."""
+    return isinstance(value, (int, float, np.floating)) and not isinstance(value, bool)
+
+
+class _EndNonFinite(gym.Wrapper):
+    """Ends a step that broke the env as a termination, as envs.base ("Non-finite steps") says.
+
+    A step is broken when its observation or reward is not finite as float32 (the dtype
+    GymVecEnv hands on: a float64 1e40 is inf there) or, for a MuJoCo env (one whose ``unwrapped``
+    has an MjData ``data``: gymnasium's MuJoCo envs, HBLike, HumanoidBench), when MuJoCo found its
+    state broken during the step. CPU MuJoCo then warns "Nan, Inf or huge value in QACC" (or QPOS,
+    QVEL) and restarts the simulation from the model's default pose mid-step, so such a step's
+    observation is finite but a teleport, and the physics of the steps after it starts from a pose
+    the task never resets to; its warning counters are the cheap way to tell, and they also catch
+    states that blow up to huge finite values (beyond mjMAXVAL = 1e10) before they reach inf.
+
+    Such a step returns terminated (not truncated), reward 0, a zero observation (never used:
+    GymVecEnv replaces it with the reset observation) and ``info[NONFINITE] = True``, with the
+    numeric entries of its info (reward terms, which become "log" entries) set to 0; SB3's
+    auto-reset then resets the env from its own random state.
+
+    ``nan_injection_rate``: the probability that a step's observation is made NaN before the check
+    (fault injection), drawn from a generator of its own, seeded by the env's seeded reset, so that
+    the env's own randomness stays as without injection.
+    """
+
+    def __init__(self, env: gym.Env, nan_injection_rate: float = 0.0):
+        super().__init__(env)
+        self.nan_injection_rate = nan_injection_rate
+        self._injection_rng = np.random.default_rng(0)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._injection_rng = np.random.default_rng([seed, 0x4E614E])
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        data = getattr(self.env.unwrapped, "data", None)  # looked up each step: an env may replace it
+        data = data if isinstance(data, mujoco.MjData) else None
+        if data is not None:  # counted from 0 in each step (a reset also zeroes them)
+            for warning in _BAD_STATE_WARNINGS:
+                data.warning[warning].number = 0
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if self.nan_injection_rate > 0 and self._injection_rng.random() < self.nan_injection_rate:
+            obs = np.full_like(obs, np.nan)
+        broken = data is not None and any(data.warning[warning].number for warning in _BAD_STATE_WARNINGS)
+        # |NaN| <= x is false: one test for NaN, inf and what float32 cannot hold
+        if not broken and np.all(np.abs(obs) <= _FLOAT32_MAX) and abs(reward) <= _FLOAT32_MAX:
+            return obs, reward, terminated, truncated, info
+        info = {key: 0.0 if _is_log_value(value) else value for key, value in info.items()}
+        info[NONFINITE] = True
+        return np.zeros_like(obs), 0.0, True, False, info
 
 
 def _require_continuous_actions(env_id: str, env: gym.Env) -> None:
@@ -201,12 +272,15 @@ class GymVecEnv(VecEnv):
         render: bool = False,
         make_kwargs: dict | None = None,
         num_workers: int | None = None,
+        nan_injection_rate: float = 0.0,
     ):
         """``make_kwargs`` go to ``gymnasium.make`` for every env; ``num_workers`` must divide
-        ``num_envs`` (None: :func:`envs.auto_num_workers`)."""
+        ``num_envs`` (None: :func:`envs.auto_num_workers`); ``nan_injection_rate``: see
+        :class:`_EndNonFinite`."""
         self.num_workers = resolve_num_workers(num_envs, num_workers)
         self.envs_per_worker = num_envs // self.num_workers
-        thunks = [_make_single(env_id, episode_length, render, make_kwargs or {}) for _ in range(num_envs)]
+        thunks = [_make_single(env_id, episode_length, render, make_kwargs or {}, nan_injection_rate)
+                  for _ in range(num_envs)]
         if self.num_workers > 1:
             k = self.envs_per_worker
             groups = [_make_group(thunks[i * k:(i + 1) * k], seed + i * k) for i in range(self.num_workers)]
@@ -229,6 +303,7 @@ class GymVecEnv(VecEnv):
         spec = self.envs.get_attr("spec")[0]
         self.max_episode_length = int(spec.max_episode_steps) if spec and spec.max_episode_steps else 0
         self.episodes = EpisodeTracker(num_envs, self.device)
+        self.nonfinite_resets = 0  # envs reset for a non-finite step since the env was built
 
     def _to_torch(self, array: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(np.asarray(array, dtype=np.float32), device=self.device)
@@ -254,14 +329,17 @@ class GymVecEnv(VecEnv):
         final_np = np.array(obs_np, dtype=np.float32, copy=True)
         time_outs_np = np.zeros(self.num_envs, dtype=bool)
         for i in np.flatnonzero(dones_np):
-            final_np[i] = infos_list[i]["terminal_observation"]
             time_outs_np[i] = infos_list[i].get("TimeLimit.truncated", False)
+            if infos_list[i].get(NONFINITE, False):  # ended by _EndNonFinite: its reset observation
+                self.nonfinite_resets += 1  # (final_np[i] is obs_np[i] already)
+            else:
+                final_np[i] = infos_list[i]["terminal_observation"]
         obs = self._to_torch(obs_np)
         final_obs = self._to_torch(final_np)
         # numeric per-step infos (reward terms and the like) become the contract's "log" entries
-        log_keys = [k for k, v in infos_list[0].items() if isinstance(v, (int, float, np.floating))
-                    and not isinstance(v, bool) and k != "TimeLimit.truncated"]
+        log_keys = [k for k, v in infos_list[0].items() if _is_log_value(v) and k != "TimeLimit.truncated"]
         log = {k: self._to_torch([info.get(k, np.nan) for info in infos_list]) for k in log_keys}
+        log["nonfinite_resets"] = torch.tensor(float(self.nonfinite_resets), device=self.device)
         rewards = self._to_torch(rewards_np)
         dones = torch.as_tensor(dones_np, device=self.device)
         episode_return, episode_length = self.episodes.update(rewards, dones)

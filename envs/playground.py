@@ -11,7 +11,7 @@ function rather than in Playground's wrappers, because those drop what the contr
   fresh ``env.reset`` from its own key.
 - Truncation (the episode-length limit) is told apart from termination (the task's ``done``),
   so only truncated episodes are bootstrapped through.
-- An env whose observation or reward turns non-finite, or whose qpos/qvel leaves MuJoCo's bound
+- An env whose observation or reward turns non-finite, or whose qpos/qvel/qacc leaves MuJoCo's bound
   (:mod:`envs.base`, "Non-finite steps"), is terminated and reset within the same function: MJX
   steps NaN states on (Playground's T1 sets ``done`` for a NaN qpos/qvel, but that step's
   observation is NaN), and no suite's task can be trusted to notice.
@@ -455,10 +455,11 @@ class PlaygroundVecEnv(VecEnv):
         return next_key, carry, self._split_obs(env_state.obs)
 
     def _healthy(self, state):
-        """bool [N]: the env's observations (every leaf) and reward are finite, and its qpos and qvel
-        within mjMAXVAL, the bound past which CPU MuJoCo calls a state broken (mj_checkPos,
-        mj_checkVel) and MJX, which checks nothing, would step on. Values that large have no use
-        in any task; they are one or two steps from inf in float32."""
+        """bool [N]: the env's observations (every leaf) and reward are finite, and its qpos, qvel and
+        qacc within mjMAXVAL = 1e10, the bound past which CPU MuJoCo calls a state broken
+        (mj_checkPos, mj_checkVel, mj_checkAcc) and MJX, which checks nothing, steps on: CartPole
+        with a qvel of 1e11 runs on with finite observations for steps, at velocities no task
+        has, a few steps from inf and NaN in float32."""
         import jax
         import jax.numpy as jnp
         import mujoco
@@ -466,7 +467,7 @@ class PlaygroundVecEnv(VecEnv):
         healthy = jnp.isfinite(state.reward)
         for leaf in jax.tree.leaves(state.obs):
             healthy &= jnp.isfinite(leaf).reshape(self.num_envs, -1).all(axis=1)
-        for name in ("qpos", "qvel"):
+        for name in ("qpos", "qvel", "qacc"):
             physics = getattr(state.data, name, None)
             if physics is not None:  # |NaN| < x is false too
                 healthy &= (jnp.abs(physics) < mujoco.mjMAXVAL).reshape(self.num_envs, -1).all(axis=1)

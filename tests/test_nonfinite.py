@@ -85,10 +85,11 @@ def with_qvel(env: PlaygroundVecEnv, i: int, value: float) -> None:
     env._carry = env._carry._replace(env_state=state.replace(data=state.data.replace(qvel=qvel)))
 
 
-@pytest.mark.parametrize("value", [math.nan, 1e20], ids=["nan", "beyond-mjMAXVAL"])
+@pytest.mark.parametrize("value", [math.nan, 1e11], ids=["nan", "beyond-mjMAXVAL"])
 def test_playground_broken_state_ends_and_resets_that_env_only(cartpoles, value):
-    """NaN: Cartpole ends the episode itself, but that step's observation is NaN. 1e20: finite, and
-    Cartpole steps on; beyond MuJoCo's bound of a sane state, so also ended."""
+    """NaN: Cartpole ends the episode itself, but that step's observation is NaN. 1e11: Cartpole
+    steps on with finite observations for several steps, but that is beyond MuJoCo's bound of a
+    sane state (1e10), so it is ended too."""
     env, twin = cartpoles
     env._env_key = twin._env_key  # the same reset keys, however often each was reset before
     env.reset()

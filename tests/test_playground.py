@@ -81,9 +81,11 @@ def test_cartpole_shapes_dtypes_devices(cartpole):
     for key, (tensor, shape, dtype) in expected.items():
         assert tensor.shape == shape and tensor.dtype == dtype and tensor.device == cartpole.device, key
     assert infos["critic_obs"] is obs
-    assert set(infos["log"]) == set(cartpole.metric_names) and "reward/upright" in infos["log"]
-    for value in infos["log"].values():
-        assert value.shape == (NUM_ENVS,) and value.dtype == torch.float32
+    assert set(infos["log"]) == {*cartpole.metric_names, "nonfinite_resets"} and "reward/upright" in infos["log"]
+    for key in cartpole.metric_names:
+        assert infos["log"][key].shape == (NUM_ENVS,) and infos["log"][key].dtype == torch.float32
+    # the run's count of envs reset for a non-finite step (tests/test_nonfinite.py)
+    assert infos["log"]["nonfinite_resets"].shape == () and infos["log"]["nonfinite_resets"].dtype == torch.float32
     # Every leaf of the carried state lives on the JAX device that matches the torch device.
     assert {leaf.device for leaf in jax.tree.leaves(cartpole.env_state)} == {cartpole.jax_device}
 

@@ -248,6 +248,10 @@ def env_facts(env, task: str, suite: str) -> dict:
         facts["action_mapping"] = "env action = low + (action + 1) / 2 * (high - low)"
         facts["action_low"], facts["action_high"] = low, high
         facts["control_period_s"] = _gym_control_period(env)
+    if task == "T1JoystickFlatTerrain":
+        from envs.sim2sim_t1 import OBS_LAYOUT
+
+        facts["observation_layout"] = layout_entries(OBS_LAYOUT)
     if task in KNOWN_LAYOUTS:
         facts["observation_layout"] = layout_entries(KNOWN_LAYOUTS[task])
     return facts

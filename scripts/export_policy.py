@@ -205,10 +205,14 @@ def policy_of(checkpoint: dict, source: str = "the checkpoint") -> tuple[Deploye
 
 def env_options(config: dict, menagerie_path: str | None, suite: str) -> dict:
     """make_env options of the checkpoint's run: its env options, a Menagerie path that exists here
-    (``menagerie_path`` first, then the run's own, else $MENAGERIE_PATH) and one worker."""
+    (``menagerie_path`` first, then the run's own, else $MENAGERIE_PATH) and one worker. The physics
+    backend and domain randomisation are left at their defaults: what is read from the env (sizes,
+    default pose, action scale, control period) does not depend on them, and a run on MuJoCo Warp
+    would otherwise need a GPU to be exported."""
     from envs import NEUTRAL_OPTIONS
 
     options = {key: config.get(key, neutral) for key, neutral in NEUTRAL_OPTIONS.items()}
+    options.update(physics_impl=NEUTRAL_OPTIONS["physics_impl"], domain_randomization=False)
     saved = options["menagerie_path"]
     options["menagerie_path"] = menagerie_path if menagerie_path is not None else (
         saved if saved is not None and Path(saved).expanduser().is_dir() else None)

@@ -40,7 +40,8 @@ defaults:
   save_buffer: on_stop           # the replay buffer beside the checkpoint a stop signal leaves
   obs_normalization: true
   fast_td3:
-    overlap: true                # the updates run while the envs step (fast_td3.py's Args.overlap)
+    overlap: false               # --overlap: the updates run while the envs step (Args.overlap); off until
+                                 # it has been measured on a GPU (CPU tests check its order)
     batch_size: 32768
     buffer_size: 51200           # per env: replay holds buffer_size x num_envs transitions
     learning_starts: 10
@@ -68,7 +69,7 @@ defaults:
     noise_clip: 0.5
     use_target_actor: false
   fast_sac:                      # fast_sac.py's Args documents each; why these values: its docstrings
-    overlap: true
+    overlap: false               # as fast_td3's
     batch_size: 32768
     buffer_size: 51200           # per env: replay holds buffer_size x num_envs transitions
     learning_starts: 10

@@ -586,6 +586,13 @@ class PlaygroundVecEnv(VecEnv):
 
     def reset(self) -> tuple[torch.Tensor, torch.Tensor]:
         previous = self._carry
+        if self._step_trace_count[0] == 0 and previous is None:  # before the compile, not after: it is slow
+            import jax
+
+            cache = jax.config.jax_compilation_cache_dir if jax.config.jax_enable_compilation_cache else None
+            print(f"{self.name}: compiling {self.num_envs} envs' reset and step with JAX, or loading them from "
+                  f"{cache or 'nowhere (the compilation cache is off)'}: a humanoid's first compile on a "
+                  "machine takes minutes", flush=True)
         self._env_key, self._carry, obs = self._jitted_reset(self._env_key)
         if previous is not None:  # the count runs over resets (the same array type: no new compile)
             self._carry = self._carry._replace(nonfinite_resets=previous.nonfinite_resets)

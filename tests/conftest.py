@@ -1,6 +1,7 @@
 """Shared test setup: JAX's persistent compilation cache in a temporary folder, for this process and
 the scripts the tests run as subprocesses, so that the tests never write to the user's
-~/.cache/fast_td3 and a compilation lowered the same way again is loaded, not redone."""
+~/.cache/fast_td3 and a compilation lowered the same way again is loaded, not redone; and where the
+robot models come from (the ``menagerie_path`` fixture)."""
 
 import csv
 import os
@@ -8,8 +9,50 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
+
+# The Menagerie robots the tests load: T1 (Playground) and H1 (HBLike).
+ROBOTS = ("booster_t1", "unitree_h1")
+MISSING = ("robot models not found: set MENAGERIE_PATH=<MuJoCo Menagerie checkout> or pass --menagerie-path DIR "
+           f"(the tests load its {'/ and '.join(ROBOTS)}/ folders)")
+
+
+def pytest_addoption(parser):
+    parser.addoption("--menagerie-path", metavar="DIR", default=None,
+                     help="MuJoCo Menagerie checkout for the tests that load robot models "
+                          "(default: $MENAGERIE_PATH, else MuJoCo Playground's own copy if it has the robots)")
+
+
+def playground_menagerie() -> Path | None:
+    """MuJoCo Playground's own Menagerie (which Playground clones when online), where it already
+    holds the robots; looking never starts a clone."""
+    try:
+        from mujoco_playground._src import mjx_env
+    except ImportError:
+        return None
+    path = Path(mjx_env.MENAGERIE_PATH)
+    return path if all((path / robot).is_dir() for robot in ROBOTS) else None
+
+
+@pytest.fixture(scope="session")
+def menagerie_path(request) -> Path:
+    """The Menagerie folder the robot tests load from: --menagerie-path, else $MENAGERIE_PATH, else
+    Playground's own copy. Without any, each test that needs it fails with the one MISSING message."""
+    for source, given in (("--menagerie-path", request.config.getoption("--menagerie-path")),
+                          ("MENAGERIE_PATH", os.environ.get("MENAGERIE_PATH"))):
+        if given:
+            path = Path(given).expanduser().resolve()
+            lacking = [robot for robot in ROBOTS if not (path / robot).is_dir()]
+            if lacking:
+                pytest.fail(f"{source} is {path}, which has no {'/ or '.join(lacking)}/ folder; {MISSING}",
+                            pytrace=False)
+            return path
+    path = playground_menagerie()
+    if path is None:
+        pytest.fail(MISSING, pytrace=False)
+    return path
 
 
 @pytest.fixture(scope="session", autouse=True)

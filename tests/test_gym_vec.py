@@ -16,8 +16,6 @@ from envs import EnvError, auto_num_workers, check_env_options, resolve_num_work
 from envs.gym_vec import EnvGroup, GymVecEnv
 
 NUM_ENVS, SEED, EPISODE_LENGTH, STEPS = 4, 3, 12, 30
-# check_env_options also looks for the HBLike robot's model (tests/test_hblike.py checks that part)
-H1_MODEL = {"menagerie_path": str(Path(__file__).resolve().parents[2] / "shared" / "menagerie-standin")}
 # Envs 0 and 3 push hard and topple the pole within a few steps (termination); envs 1 and 2 barely
 # push and last until the 12-step limit (truncation): both kinds of end, at different steps, mixed
 # within a worker.
@@ -176,7 +174,9 @@ def test_a_renderer_that_fails_gives_its_reason_and_the_envs_go_on(num_workers):
         venv.close()
 
 
-def test_a_num_workers_that_does_not_divide_num_envs_is_refused():
+def test_a_num_workers_that_does_not_divide_num_envs_is_refused(menagerie_path):
+    # check_env_options also looks for the HBLike robot's model (tests/test_hblike.py checks that part)
+    h1_model = {"menagerie_path": str(menagerie_path)}
     expected = ("--num-workers 3 does not divide --num-envs 8 (every worker steps the same number of envs); "
                 "pass one of 1, 2, 4, 8, or leave --num-workers unset for the largest divisor of --num-envs up "
                 "to the CPU count")
@@ -187,9 +187,9 @@ def test_a_num_workers_that_does_not_divide_num_envs_is_refused():
         envs.make_env("Pendulum-v1", 8, 0, num_workers=3)
     assert str(error.value) == expected
     with pytest.raises(EnvError) as error:
-        check_env_options("HBLike-H1Walk-v0", num_envs=8, num_workers=3, **H1_MODEL)
+        check_env_options("HBLike-H1Walk-v0", num_envs=8, num_workers=3, **h1_model)
     assert str(error.value) == expected
-    check_env_options("HBLike-H1Walk-v0", num_envs=8, num_workers=4, **H1_MODEL)
+    check_env_options("HBLike-H1Walk-v0", num_envs=8, num_workers=4, **h1_model)
     with pytest.raises(EnvError, match=r"^--num-workers 7 does not divide --num-envs 720 .*; pass a divisor of 720, "):
         resolve_num_workers(720, 7)  # 720 has 30 divisors: too many to list
     with pytest.raises(EnvError) as error:
@@ -198,7 +198,7 @@ def test_a_num_workers_that_does_not_divide_num_envs_is_refused():
                                 "--num-workers unset for the largest divisor of --num-envs up to the CPU count")
 
 
-def test_playground_refuses_num_workers():
+def test_playground_refuses_num_workers(menagerie_path):
     # _refuse_unsupported is what check_env_options and make_env apply; resolving a Playground name
     # would import MuJoCo Playground (~10 s), so the suite is named directly.
     from envs import _refuse_unsupported, _supported_options
@@ -208,7 +208,7 @@ def test_playground_refuses_num_workers():
     assert str(error.value) == "--num-workers 4 is not supported by playground envs; leave it at None"
     _refuse_unsupported("playground", {"num_workers": None}, _supported_options("T1JoystickFlatTerrain", "playground"))
     check_env_options("Pendulum-v1", num_workers=2)
-    check_env_options("HBLike-H1Walk-v0", num_workers=2, **H1_MODEL)
+    check_env_options("HBLike-H1Walk-v0", num_workers=2, menagerie_path=str(menagerie_path))
 
 
 class EnvsBuilt(Exception):

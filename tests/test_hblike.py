@@ -23,7 +23,6 @@ import envs.hblike  # noqa: F401  (registers the HBLike-* ids)
 from envs.hblike.rewards import tolerance
 from envs.hblike.tasks import H1Walk
 
-STANDIN = Path(__file__).resolve().parents[2] / "shared" / "menagerie-standin"
 TASK_IDS = ["HBLike-H1Stand-v0", "HBLike-H1Walk-v0", "HBLike-H1Run-v0"]
 
 # joint: (kp, kv, force limit, ctrl low, ctrl high), from the spec's tables.
@@ -54,22 +53,13 @@ HOME_QPOS = [0, 0, 0.98, 1, 0, 0, 0] + [0, 0, -0.4, 0.8, -0.4] * 2 + [0] + [0] *
 ACTION_JOINTS = list(SPEC_ACTUATORS)
 
 
-def standin() -> Path:
-    if not (STANDIN / "unitree_h1" / "scene.xml").is_file():
-        pytest.fail(
-            f"Menagerie stand-in not found at {STANDIN} (expected shared/menagerie-standin next to the "
-            "repository, with unitree_h1/scene.xml)"
-        )
-    return STANDIN
-
-
-def make(task_id: str, **kwargs) -> gym.Env:
-    return gym.make(task_id, menagerie_path=standin(), **kwargs)
+def make(task_id: str, menagerie_path: Path, **kwargs) -> gym.Env:
+    return gym.make(task_id, menagerie_path=menagerie_path, **kwargs)
 
 
 @pytest.fixture(scope="module")
-def task_envs():
-    made = {task_id: make(task_id) for task_id in TASK_IDS}
+def task_envs(menagerie_path):
+    made = {task_id: make(task_id, menagerie_path) for task_id in TASK_IDS}
     yield made
     for env in made.values():
         env.close()
@@ -203,8 +193,8 @@ class HurdleWalk(H1Walk):
         box.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.1, 0.1, 0.1], mass=1.0)
 
 
-def test_task_subclass_edits_the_scene_in_a_hook():
-    env = HurdleWalk(menagerie_path=standin())
+def test_task_subclass_edits_the_scene_in_a_hook(menagerie_path):
+    env = HurdleWalk(menagerie_path=menagerie_path)
     assert env.model.body("hurdle").id > 0 and env.model.nu == 19
     obs, _ = env.reset(seed=0)
     # The box's free joint extends qpos/qvel; reset puts the robot at "home" and the box where the
@@ -317,8 +307,8 @@ def test_termination_below_pelvis_height(task_envs):
     assert terminated, "random actions did not make the robot fall in 500 steps"
 
 
-def test_truncation_at_1000_steps():
-    env = make("HBLike-H1Stand-v0")
+def test_truncation_at_1000_steps(menagerie_path):
+    env = make("HBLike-H1Stand-v0", menagerie_path)
     inner = env.unwrapped
     env.reset(seed=0)
     home = np.array(HOME_QPOS, dtype=np.float64)
@@ -332,8 +322,8 @@ def test_truncation_at_1000_steps():
     env.close()
 
 
-def test_make_env_subproc_shapes_and_final_obs():
-    venv = envs.make_env("HBLike-H1Walk-v0", 2, 7, menagerie_path=str(standin()), num_workers=2)
+def test_make_env_subproc_shapes_and_final_obs(menagerie_path):
+    venv = envs.make_env("HBLike-H1Walk-v0", 2, 7, menagerie_path=str(menagerie_path), num_workers=2)
     try:
         assert type(venv.envs).__name__ == "SubprocVecEnv"
         assert (venv.num_obs, venv.num_critic_obs, venv.num_actions) == (51, 51, 19)
@@ -363,9 +353,9 @@ def test_make_env_subproc_shapes_and_final_obs():
         venv.close()
 
 
-def test_make_env_subproc_time_outs():
+def test_make_env_subproc_time_outs(menagerie_path):
     # A 10-step limit: the held home pose survives it, so both episodes end by truncation.
-    venv = envs.make_env("HBLike-H1Stand-v0", 2, 0, menagerie_path=str(standin()), episode_length=10)
+    venv = envs.make_env("HBLike-H1Stand-v0", 2, 0, menagerie_path=str(menagerie_path), episode_length=10)
     try:
         assert venv.max_episode_length == 10
         venv.reset()
@@ -382,7 +372,7 @@ def test_make_env_subproc_time_outs():
         venv.close()
 
 
-def test_a_mujoco_env_without_a_display_names_the_headless_backend():
+def test_a_mujoco_env_without_a_display_names_the_headless_backend(menagerie_path):
     # MuJoCo picks its OpenGL backend at import: glfw with no display cannot draw, in a fresh process
     script = (
         "import torch, envs\n"
@@ -396,7 +386,7 @@ def test_a_mujoco_env_without_a_display_names_the_headless_backend():
         "venv.close()\n"
     )
     environment = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    environment.update(MUJOCO_GL="glfw", MENAGERIE_PATH=str(standin()))
+    environment.update(MUJOCO_GL="glfw", MENAGERIE_PATH=str(menagerie_path))
     result = subprocess.run([sys.executable, "-c", script], env=environment, capture_output=True, text=True,
                             timeout=120)
     assert result.returncode == 0, result.stderr[-2000:]

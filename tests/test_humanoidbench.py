@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import sys
 import textwrap
-from pathlib import Path
 
 import gymnasium as gym
 import pytest
@@ -14,8 +13,6 @@ import torch
 
 import envs
 from envs import humanoidbench
-
-STANDIN = Path(__file__).resolve().parents[2] / "shared" / "menagerie-standin"
 
 FAKE_ID = "h1-fakewalk-v0"
 
@@ -74,10 +71,8 @@ def test_humanoidbench_ids():
     assert envs.resolve_env("h1hand-walk-v0") == ("h1hand-walk-v0", "humanoidbench")
 
 
-def test_humanoid_bench_imported_only_for_its_ids(fake_humanoid_bench):
-    if not STANDIN.is_dir():
-        pytest.fail(f"Menagerie stand-in not found at {STANDIN}")
-    for name, options in [("HBLike-H1Walk-v0", {"menagerie_path": str(STANDIN)}), ("Pendulum-v1", {})]:
+def test_humanoid_bench_imported_only_for_its_ids(fake_humanoid_bench, menagerie_path):
+    for name, options in [("HBLike-H1Walk-v0", {"menagerie_path": str(menagerie_path)}), ("Pendulum-v1", {})]:
         envs.make_env(name, 1, 0, **options).close()
         assert "humanoid_bench" not in sys.modules, name
     assert FAKE_ID not in gym.registry

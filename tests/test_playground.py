@@ -21,18 +21,8 @@ from envs import EnvError, check_env_options, make_env, resolve_env
 from envs.menagerie import missing_message
 from envs.playground import TUNED_REWARD_SCALES, PlaygroundVecEnv, task_config
 
-MENAGERIE_STANDIN = Path(__file__).resolve().parents[2] / "shared" / "menagerie-standin"
 CARTPOLE_EPISODE = 5
 NUM_ENVS = 4
-
-
-def standin_path() -> Path:
-    if not (MENAGERIE_STANDIN / "booster_t1").is_dir():
-        pytest.fail(
-            f"the Menagerie stand-in is missing at {MENAGERIE_STANDIN} (shared/menagerie-standin beside "
-            "the checkout); the T1 tests need it"
-        )
-    return MENAGERIE_STANDIN
 
 
 @pytest.fixture(scope="module")
@@ -47,8 +37,8 @@ def cartpole_raw_step(cartpole):
 
 
 @pytest.fixture(scope="module")
-def t1() -> PlaygroundVecEnv:
-    return PlaygroundVecEnv("T1JoystickFlatTerrain", NUM_ENVS, seed=0, menagerie_path=standin_path())
+def t1(menagerie_path) -> PlaygroundVecEnv:
+    return PlaygroundVecEnv("T1JoystickFlatTerrain", NUM_ENVS, seed=0, menagerie_path=menagerie_path)
 
 
 def random_actions(env: PlaygroundVecEnv, generator: torch.Generator) -> torch.Tensor:
@@ -264,7 +254,7 @@ def test_a_compilation_cache_the_user_chose_wins(tmp_path):
     assert "CACHE None\n" in result.stdout and not (tmp_path / "xdg" / "fast_td3").exists()
 
 
-# --- T1 on the Menagerie stand-in ---
+# --- T1 on the Menagerie of the menagerie_path fixture ---
 
 
 def test_t1_sizes_match_raw_playground(t1):
@@ -313,10 +303,10 @@ def test_t1_step_compiles_once(t1):
     assert t1._jitted_reset._cache_size() == 1
 
 
-def test_t1_domain_randomization_builds(t1):
+def test_t1_domain_randomization_builds(t1, menagerie_path):
     """Building traces the vmapped-over-models reset and step (compiling them would take minutes)."""
     env = PlaygroundVecEnv(
-        "T1JoystickFlatTerrain", 3, seed=0, domain_randomization=True, menagerie_path=standin_path()
+        "T1JoystickFlatTerrain", 3, seed=0, domain_randomization=True, menagerie_path=menagerie_path
     )
     sizes = (env.num_obs, env.num_critic_obs, env.num_actions)
     assert sizes == (t1.num_obs, t1.num_critic_obs, t1.num_actions)

@@ -6,32 +6,28 @@ size), so each test compiles T1 once: about 80 s per test on 2 cores."""
 import csv
 from pathlib import Path
 
-import pytest
 import torch
 
 import fast_td3
 import ppo_baseline
 from envs.playground import PlaygroundVecEnv
 
-MENAGERIE_STANDIN = Path(__file__).resolve().parents[2] / "shared" / "menagerie-standin"
 
-
-def tiny_t1_run(out: Path) -> list[str]:
+def tiny_t1_run(out: Path, menagerie_path: Path) -> list[str]:
     """The flags both tests share: T1JoystickRough on CPU with 2 training and 2 evaluation envs of
     6-step episodes (one env size, so the evaluation env reuses the compiled step) and tiny networks."""
-    if not (MENAGERIE_STANDIN / "booster_t1").is_dir():
-        pytest.fail(f"the Menagerie stand-in is missing at {MENAGERIE_STANDIN}")
     return [
-        "--env", "T1JoystickRough", "--device", "cpu", "--menagerie-path", str(MENAGERIE_STANDIN),
+        "--env", "T1JoystickRough", "--device", "cpu", "--menagerie-path", str(menagerie_path),
         "--num-envs", "2", "--num-eval-envs", "2", "--total-steps", "24", "--episode-length", "6",
         "--actor-hidden-dims", "16", "--critic-hidden-dims", "16", "--out", str(out),
     ]
 
 
-def test_fast_td3_trains_on_t1_joystick_rough(tmp_path):
+def test_fast_td3_trains_on_t1_joystick_rough(tmp_path, menagerie_path):
     out = tmp_path / "run"
     row = fast_td3.main([
-        *tiny_t1_run(out), "--learning-starts", "2", "--batch-size", "16", "--buffer-size", "20", "--num-atoms", "11",
+        *tiny_t1_run(out, menagerie_path), "--learning-starts", "2", "--batch-size", "16", "--buffer-size", "20",
+        "--num-atoms", "11",
     ])
     config = (out / "config.yaml").read_text()
     assert "env: T1JoystickRoughTerrain" in config and "gamma: 0.97" in config  # the Playground suite's values
@@ -44,10 +40,10 @@ def test_fast_td3_trains_on_t1_joystick_rough(tmp_path):
     assert (out / "checkpoints" / "final.pt").exists()
 
 
-def test_ppo_trains_on_t1_joystick_rough_with_the_privileged_critic(tmp_path):
+def test_ppo_trains_on_t1_joystick_rough_with_the_privileged_critic(tmp_path, menagerie_path):
     out = tmp_path / "run"
     row = ppo_baseline.main([
-        *tiny_t1_run(out), "--num-steps-per-env", "4", "--num-minibatches", "2", "--num-epochs", "1",
+        *tiny_t1_run(out, menagerie_path), "--num-steps-per-env", "4", "--num-minibatches", "2", "--num-epochs", "1",
         "--eval-interval", "1", "--log-interval", "1",
     ])
     config = (out / "config.yaml").read_text()
@@ -62,7 +58,7 @@ def test_ppo_trains_on_t1_joystick_rough_with_the_privileged_critic(tmp_path):
     assert any(key.startswith("env/reward/") for key in rows[-1])
     # The actor reads Playground's "state", the critic its "privileged_state": sizes from the raw env.
     sizes = PlaygroundVecEnv("T1JoystickRoughTerrain", 1, seed=0,
-                             menagerie_path=MENAGERIE_STANDIN).playground_env.observation_size
+                             menagerie_path=menagerie_path).playground_env.observation_size
     modules = torch.load(out / "checkpoints" / "final.pt", weights_only=False)["agent"]["modules"]
     assert modules["actor.net.0.weight"].shape[1] == sizes["state"][0]
     assert modules["critic.net.0.weight"].shape[1] == sizes["privileged_state"][0]

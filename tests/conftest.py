@@ -25,6 +25,23 @@ def pytest_addoption(parser):
                           "(default: $MENAGERIE_PATH, else MuJoCo Playground's own copy if it has the robots)")
 
 
+_needing_models: set[str] = set()  # the tests that failed for want of robot models
+
+
+def pytest_runtest_logreport(report):
+    if report.failed and MISSING in report.longreprtext:
+        _needing_models.add(report.nodeid)
+
+
+@pytest.hookimpl(wrapper=True, tryfirst=True)
+def pytest_terminal_summary(terminalreporter):
+    # the message once, in full, last (the short summary above cuts its lines at the terminal's width)
+    yield
+    if _needing_models:
+        terminalreporter.write_sep("=", f"tests without robot models: {len(_needing_models)}", red=True)
+        terminalreporter.write_line(MISSING)
+
+
 def playground_menagerie() -> Path | None:
     """MuJoCo Playground's own Menagerie (which Playground clones when online), where it already
     holds the robots; looking never starts a clone."""

@@ -65,7 +65,7 @@ def test_layers_resolve_in_order_with_the_script_section_winning():
                           "G1JoystickRoughTerrain"]
 
 
-# Training length of the off-policy scripts in iterations, from ../shared/reference/HPARAMS.md
+# Training length of the off-policy scripts in iterations, from the FastTD3 report's release (hparams.yaml cites it)
 # (Playground: 150k base, humanoid joystick 100k, Go1 50k; HumanoidBench: 100k base and its overrides).
 REPORT_ITERATIONS = {
     ("CartpoleBalance", "playground"): 150_000, ("CheetahRun", "playground"): 150_000,

@@ -26,7 +26,6 @@ sys.path.insert(0, str(REPO / "scripts"))
 import export_policy  # noqa: E402
 import play  # noqa: E402
 
-MENAGERIE_STANDIN = REPO.parent / "shared" / "menagerie-standin"
 NETS = ["--device", "cpu", "--actor-hidden-dims", "16", "16", "--critic-hidden-dims", "16", "--num-workers", "1"]
 OFF_POLICY = [*NETS, "--num-envs", "2", "--num-eval-envs", "1", "--batch-size", "32", "--num-atoms", "11",
               "--buffer-size", "500", "--num-updates", "1"]
@@ -181,14 +180,14 @@ def test_play_runs_a_checkpoint_itself(checkpoints, capsys):
 
 
 @pytest.fixture(scope="module")
-def hblike_policy(tmp_path_factory) -> Path:
+def hblike_policy(tmp_path_factory, menagerie_path) -> Path:
     """A (random) FastTD3 policy for HBLike-H1Walk-v0, saved by fast_td3.save_checkpoint and exported."""
     folder = tmp_path_factory.mktemp("hblike")
-    args, _ = fast_td3.parse_args(["--env", "HBLike-H1Walk-v0", "--menagerie-path", str(MENAGERIE_STANDIN),
+    args, _ = fast_td3.parse_args(["--env", "HBLike-H1Walk-v0", "--menagerie-path", str(menagerie_path),
                                    *OFF_POLICY])
     from envs import make_env
 
-    env = make_env("HBLike-H1Walk-v0", 1, 0, "cpu", menagerie_path=str(MENAGERIE_STANDIN), num_workers=1)
+    env = make_env("HBLike-H1Walk-v0", 1, 0, "cpu", menagerie_path=str(menagerie_path), num_workers=1)
     sizes = env.num_obs, env.num_critic_obs, env.num_actions
     env.close()
     agent = fast_td3.FastTD3(args, *sizes, "cpu")
@@ -200,12 +199,12 @@ def hblike_policy(tmp_path_factory) -> Path:
     return folder / "h1.pt"
 
 
-def test_play_runs_an_exported_hblike_policy_and_records_it(hblike_policy, tmp_path):
+def test_play_runs_an_exported_hblike_policy_and_records_it(hblike_policy, tmp_path, menagerie_path):
     video = tmp_path / "h1.mp4"
     # a process of its own: MuJoCo picks its OpenGL backend (EGL here, headless) when first imported
     result = subprocess.run([sys.executable, str(REPO / "scripts" / "play.py"), str(hblike_policy), "--env",
                              "HBLike-H1Walk-v0", "--episode-length", "10", "--video", str(video),
-                             "--menagerie-path", str(MENAGERIE_STANDIN)],
+                             "--menagerie-path", str(menagerie_path)],
                             capture_output=True, text=True, env={**os.environ, "MUJOCO_GL": "egl"}, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     lines = result.stdout.splitlines()

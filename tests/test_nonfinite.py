@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import copy
 import math
-from pathlib import Path
 
 import gymnasium as gym
 import jax
@@ -26,7 +25,6 @@ from envs.playground import PlaygroundVecEnv
 
 NUM_ENVS, BROKEN = 4, 1  # env BROKEN is the one each fault hits
 EPISODE = 20  # steps; no test reaches the time limit, and CartpoleBalance never ends by itself
-STANDIN = Path(__file__).resolve().parents[2] / "shared" / "menagerie-standin"
 STEPPED = ("obs", "rewards", "dones", "time_outs", "final_obs", "final_critic_obs", "critic_obs",
            "episode_return", "episode_length")
 
@@ -194,17 +192,15 @@ CPU_FAULTS = {
 }
 
 
-def make_cpu(env_id: str, **options):
-    if env_id.startswith("HBLike-"):
-        if not (STANDIN / "unitree_h1" / "scene.xml").is_file():
-            pytest.fail(f"the Menagerie stand-in is missing at {STANDIN}; the HBLike tests need it")
-        options["menagerie_path"] = str(STANDIN)
+def make_cpu(env_id: str, menagerie=None, **options):
+    if menagerie is not None:  # the robot models of HBLike-* tasks (conftest's menagerie_path)
+        options["menagerie_path"] = str(menagerie)
     return envs.make_env(env_id, NUM_ENVS, seed=3, episode_length=EPISODE, **options)
 
 
-def cpu_reset_obs(env_id: str, member: gym.Env) -> torch.Tensor:
+def cpu_reset_obs(env_id: str, member: gym.Env, menagerie=None) -> torch.Tensor:
     """The observation ``member`` resets to next, from its own random generator (left as it is)."""
-    kwargs = {"menagerie_path": str(STANDIN)} if env_id.startswith("HBLike-") else {}
+    kwargs = {"menagerie_path": str(menagerie)} if menagerie is not None else {}
     probe = gym.wrappers.FlattenObservation(gym.make(env_id, **kwargs))
     try:
         probe.reset(seed=0)
@@ -215,9 +211,10 @@ def cpu_reset_obs(env_id: str, member: gym.Env) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("fault", list(CPU_FAULTS))
-def test_cpu_broken_state_ends_and_resets_that_env_only(fault):
+def test_cpu_broken_state_ends_and_resets_that_env_only(fault, request):
     env_id, breaks = CPU_FAULTS[fault]
-    env, twin = make_cpu(env_id, num_workers=1), make_cpu(env_id, num_workers=1)
+    menagerie = request.getfixturevalue("menagerie_path") if env_id.startswith("HBLike-") else None
+    env, twin = make_cpu(env_id, menagerie, num_workers=1), make_cpu(env_id, menagerie, num_workers=1)
     try:
         env.reset()
         twin.reset()
@@ -231,7 +228,7 @@ def test_cpu_broken_state_ends_and_resets_that_env_only(fault):
 
         member = env.envs.envs[BROKEN]
         breaks(member)
-        reset_obs = cpu_reset_obs(env_id, member)
+        reset_obs = cpu_reset_obs(env_id, member, menagerie)
         actions = (torch.rand(NUM_ENVS, env.num_actions, generator=generator) * 2 - 1) * small
         out, twin_out = step(env, actions), step(twin, actions)
         assert not twin_out["dones"].any()

@@ -29,7 +29,6 @@ sys.path.insert(0, str(REPO / "scripts"))
 import export_policy  # noqa: E402
 import sim2sim  # noqa: E402
 
-MENAGERIE_STANDIN = REPO.parent / "shared" / "menagerie-standin"
 TASK = "T1JoystickFlatTerrain"
 NUM_ENVS = 2
 EPISODE = 30
@@ -44,15 +43,9 @@ PHYSICS = ("local_linvel", "gyro", "gravity", "joint_pos_minus_default", "joint_
 BOOKKEEPING = ("command", "last_action", "gait_phase_cos", "gait_phase_sin")
 
 
-def standin() -> str:
-    if not (MENAGERIE_STANDIN / "booster_t1").is_dir():
-        pytest.fail(f"the Menagerie stand-in is missing at {MENAGERIE_STANDIN}; the T1 tests need it")
-    return str(MENAGERIE_STANDIN)
-
-
 @pytest.fixture(scope="module")
-def t1():
-    env = make_env(TASK, NUM_ENVS, 0, "cpu", episode_length=EPISODE, menagerie_path=standin())
+def t1(menagerie_path):
+    env = make_env(TASK, NUM_ENVS, 0, "cpu", episode_length=EPISODE, menagerie_path=str(menagerie_path))
     yield env
     env.close()
 
@@ -194,11 +187,11 @@ def test_the_side_by_side_comparison_runs(t1):
 
 
 @pytest.fixture(scope="module")
-def t1_policy(tmp_path_factory, t1) -> Path:
+def t1_policy(tmp_path_factory, t1, menagerie_path) -> Path:
     """A random FastTD3 T1 policy, saved by fast_td3.save_checkpoint and exported to ONNX."""
     folder = tmp_path_factory.mktemp("t1")
-    args, _ = fast_td3.parse_args(["--env", TASK, "--menagerie-path", standin(), "--device", "cpu", "--num-envs", "2",
-                                   "--num-eval-envs", "1", "--buffer-size", "100", "--batch-size", "32",
+    args, _ = fast_td3.parse_args(["--env", TASK, "--menagerie-path", str(menagerie_path), "--device", "cpu",
+                                   "--num-envs", "2", "--num-eval-envs", "1", "--buffer-size", "100", "--batch-size", "32",
                                    "--actor-hidden-dims", "16", "--critic-hidden-dims", "16", "--num-atoms", "11"])
     agent = fast_td3.FastTD3(args, t1.num_obs, t1.num_critic_obs, t1.num_actions, "cpu")
     checkpoint = folder / "checkpoints" / "step_4096.pt"
@@ -221,11 +214,11 @@ def test_the_t1_sidecar_reads_the_task(t1_policy, t1):
     assert sidecar["joint_names"][:2] == ["AAHead_yaw", "Head_pitch"] and len(sidecar["joint_names"]) == 23
 
 
-def test_sim2sim_runs_an_exported_policy(t1_policy, t1, tmp_path, capsys):
+def test_sim2sim_runs_an_exported_policy(t1_policy, t1, tmp_path, capsys, menagerie_path):
     out = tmp_path / "gap.json"
     # the same task options and env count as the fixture's: its compiled reset and step are reused
     assert sim2sim.main([str(t1_policy), "--episodes", str(NUM_ENVS), "--episode-length", str(EPISODE),
-                         "--menagerie-path", standin(), "--json", str(out)]) == 0
+                         "--menagerie-path", str(menagerie_path), "--json", str(out)]) == 0
     printed = capsys.readouterr().out.splitlines()
     assert printed[0] == f"| {TASK} (episodes of 0.6 s) | Playground (MJX) | plain MuJoCo |"
     assert printed[-1] == f"wrote {out}"

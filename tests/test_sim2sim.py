@@ -190,9 +190,10 @@ def test_the_side_by_side_comparison_runs(t1):
 def t1_policy(tmp_path_factory, t1, menagerie_path) -> Path:
     """A random FastTD3 T1 policy, saved by fast_td3.save_checkpoint and exported to ONNX."""
     folder = tmp_path_factory.mktemp("t1")
-    args, _ = fast_td3.parse_args(["--env", TASK, "--menagerie-path", str(menagerie_path), "--device", "cpu",
-                                   "--num-envs", "2", "--num-eval-envs", "1", "--buffer-size", "100",
-                                   "--batch-size", "32", "--actor-hidden-dims", "16", "--critic-hidden-dims", "16", "--num-atoms", "11"])
+    args, _ = fast_td3.parse_args([
+        "--env", TASK, "--menagerie-path", str(menagerie_path), "--device", "cpu", "--num-envs", "2",
+        "--num-eval-envs", "1", "--buffer-size", "100", "--batch-size", "32", "--actor-hidden-dims", "16",
+        "--critic-hidden-dims", "16", "--num-atoms", "11"])
     agent = fast_td3.FastTD3(args, t1.num_obs, t1.num_critic_obs, t1.num_actions, "cpu")
     checkpoint = folder / "checkpoints" / "step_4096.pt"
     fast_td3.save_checkpoint(checkpoint, agent, args, {"iteration": 1, "env_steps": 4096, "updates": 2,

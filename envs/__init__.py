@@ -17,6 +17,7 @@ value refuses it instead of ignoring it.
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import os
 from typing import Any
@@ -24,6 +25,7 @@ from typing import Any
 import torch
 
 from envs.base import VecEnv
+from envs.options import EnvOptions
 
 __all__ = ["EnvError", "VecEnv", "auto_num_workers", "check_env_options", "make_env", "resolve_env",
            "resolve_num_workers", "user_cache_dir"]
@@ -69,17 +71,9 @@ def resolve_env(name: str) -> tuple[str, str]:
     )
 
 
-# The neutral value of every suite option: a suite that does not support an option accepts it
-# only at this value.
-NEUTRAL_OPTIONS: dict[str, Any] = {
-    "episode_length": None,
-    "domain_randomization": False,
-    "push_perturbations": False,
-    "tuned_reward": False,
-    "physics_impl": "jax",
-    "menagerie_path": None,
-    "num_workers": None,  # CPU suites: worker processes (None: auto_num_workers)
-}
+# The neutral value of every suite option (EnvOptions' defaults): a suite that does not support an
+# option accepts it only at this value.
+NEUTRAL_OPTIONS: dict[str, Any] = dataclasses.asdict(EnvOptions())
 
 
 def _refuse_unsupported(suite: str, options: dict[str, Any], supported: set[str]) -> None:

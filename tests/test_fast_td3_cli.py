@@ -150,7 +150,7 @@ def test_corrupt_checkpoint_is_refused_and_left_alone(tmp_path, capsys):
     torch.save({"weights": 1}, other)
     text = run_bad(["--resume", str(other)], capsys)
     assert text == f"fast_td3.py: error: {other} is not a fast_td3.py checkpoint; pass a file from <run>/checkpoints/"
-    torch.save({"algorithm": "ppo", "config": {}}, other)  # what ppo_baseline.py writes at the top level
+    torch.save({"algorithm": "ppo_baseline", "config": {}}, other)  # what ppo_baseline.py writes at the top level
     text = run_bad(["--resume", str(other)], capsys)
     assert text == (f"fast_td3.py: error: {other} was written by ppo_baseline.py, not fast_td3.py; "
                     f"resume it with python ppo_baseline.py --resume {other}")

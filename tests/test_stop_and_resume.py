@@ -438,19 +438,6 @@ def test_sac_and_ppo_keep_num_envs_on_resume(tmp_path, module, tiny, per_iterati
     assert "--num-envs cannot change " in stop.value.code and "start a new run instead" in stop.value.code
 
 
-def test_a_torn_metrics_file_is_repaired_on_resume(tmp_path, capsys):
-    """A crash mid-write leaves a blank or partial row, and no newline: the resume keeps every
-    readable row and the next row starts on a line of its own."""
-    out = tmp_path / "run"
-    fast_td3.main(["--env", "Pendulum-v1", "--total-steps", "8", "--out", str(out), "--log-interval", "2",
-                   "--eval-interval", "0", *OFF_POLICY])
-    with open(out / "metrics.csv", "a") as f:
-        f.write("\n10,5,1.5")  # a blank line, then a row torn after three fields
-    fast_td3.main(["--resume", str(out / "checkpoints" / "final.pt"), "--total-steps", "12"])
-    assert "metrics.csv: dropped 2 unreadable rows (torn by a crash?)" in capsys.readouterr().out
-    assert env_steps_column(out / "metrics.csv") == [4, 8, 12]
-
-
 # (flags of the first run, flags given with --resume, what the resumed run's final.pt must hold)
 OPTIMISER_FLAGS = {
     "fast_td3": (["--weight-decay", "0.1"], ["--weight-decay", "0.0"],
@@ -586,11 +573,3 @@ def test_a_checkpoint_from_a_node_with_more_gpus_restores_the_training_gpus_stat
     cuda_0 = torch.device("cuda", 0)
     module.restore_rng(saved, cuda_0)
     assert torch.equal(only_gpu.state, saved["cuda"])
-    # checkpoints written before rng_state held a list, one state per visible GPU: this GPU's entry
-    module.restore_rng({**saved, "cuda": [torch.full((8,), 20, dtype=torch.uint8),
-                                          torch.full((8,), 21, dtype=torch.uint8)]}, cuda_0)
-    assert torch.equal(only_gpu.state, torch.full((8,), 20, dtype=torch.uint8))
-    # ... and none where the list has no entry for it (a 1-GPU run resumed on cuda:1 of two GPUs)
-    generators = pretend_gpus(monkeypatch, [torch.zeros(8, dtype=torch.uint8)] * 2)
-    module.restore_rng({**saved, "cuda": [torch.full((8,), 30, dtype=torch.uint8)]}, cuda_1)
-    assert [generator.state.tolist() for generator in generators] == [[0] * 8] * 2

@@ -1,36 +1,21 @@
-"""FastSAC: the FastTD3 recipe (parallel envs, big batches, distributional critic) applied to SAC.
+"""FastSAC: the FastTD3 recipe (parallel envs, big batches, a distributional critic) applied to SAC.
 
 Differences from plain SAC (Haarnoja et al., 2018; CleanRL's sac_continuous_action.py):
-- Thousands of envs step in parallel (one *iteration* = one step of every env, then
-  ``num_updates`` gradient updates), and updates use very large batches (32,768).
-- The twin critics are distributional (C51): each predicts a categorical distribution over
-  ``num_atoms`` fixed returns in [v_min, v_max], trained by cross-entropy against the n-step soft
-  Bellman target projected onto that support. Clipped double Q picks, per sample, the target
-  critic whose expected value is smaller.
-- The soft target's entropy term moves the support: the target distribution is that of
-  r + gamma^k * bootstrap * (z - alpha * log_pi(a'|s')), i.e. every atom of the bootstrapped
-  distribution is shifted by -alpha * log_pi before the projection (see ``FastSAC.update_critic``).
-  Only the bootstrap state's entropy enters an n-step target, not that of the k-1 states between.
-- n-step returns, a per-env ring replay buffer kept on the training device, running observation
-  normalisation, AdamW with weight decay, optional cosine learning-rate decay, target critics
-  with tau=0.1, actor (and temperature) updates every ``policy_frequency`` critic updates.
-- Asymmetric actor-critic: the critic sees the env's privileged observations when it has any.
-- A small initial temperature (``init_alpha`` 0.001, as in the FastTD3 release's FastSAC) and
-  log-std bounded to [-5, 0] (plain SAC implementations use [-5, 2]); see ``Actor``.
-- Speed: bf16 autocast, torch.compile and CUDA graphs (all switchable). Acting, the buffer and the
-  updates never wait for the host; only metrics rows, evaluations and checkpoints do, and the envs
-  simulated on the CPU (gymnasium, HumanoidBench) at every step.
+- Thousands of envs step in parallel: an *iteration* is one step of every env, then ``num_updates`` updates
+  on batches of 32,768; n-step returns from a per-env ring replay buffer on the training device.
+- Distributional twin critics (C51) over ``num_atoms`` returns in [v_min, v_max], trained by cross-entropy
+  to the projected n-step soft target; clipped double Q takes, per sample, the target critic of smaller mean.
+- The soft target's entropy term shifts the support: the target is the distribution of
+  r + gamma^k * bootstrap * (z - alpha * log_pi(a'|s')), with only the bootstrap state's entropy.
+- Target critics with tau 0.1, actor and temperature updates every ``policy_frequency`` critic updates, a
+  small initial temperature (``init_alpha`` 0.001, as in the FastTD3 release) and the log-std bounded to
+  [-5, 0] (plain SAC: [-5, 2]; see ``Actor``); running observation normalisation; the critic sees the env's
+  privileged observations. Evaluation acts with tanh(mean).
+- Speed: bf16 autocast, torch.compile with CUDA graphs, and (--overlap) the updates on a CUDA stream of
+  their own while the envs step; only metrics rows, evaluations and checkpoints wait for the device.
 
-Differences from fast_td3.py (otherwise the same file, section for section):
-- The actor is a tanh-squashed Gaussian with a state-dependent log-std; exploration is sampling
-  from it, so there is no mixed exploration noise (std_min/std_max), no target policy smoothing
-  (policy_noise/noise_clip) and no target actor. Evaluation acts with tanh(mean).
-- The critic target subtracts the entropy term (above); the actor minimises alpha * log_pi - Q.
-- A learned temperature alpha = exp(log_alpha) (``autotune``, ``alpha_lr``, ``init_alpha``,
-  ``target_entropy_scale``), updated with the actor.
-
-Run ``python fast_sac.py --env T1JoystickRough`` (defaults from hparams.yaml; ``--help`` shows
-the values that will run for that env).
+Run ``python fast_sac.py --env T1JoystickRough`` (defaults from hparams.yaml; ``--help`` shows them for
+that env). The run plumbing, the same in every algorithm script, is the appendix at the end.
 """
 
 from __future__ import annotations
@@ -43,12 +28,12 @@ import importlib.util
 import math
 import os
 import random
+import re
 import signal
 import sys
 import time
 import types
 import typing
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -61,548 +46,104 @@ import yaml
 from tqdm import tqdm
 
 from envs import EnvError, auto_num_workers, check_env_options, make_env, resolve_env, user_cache_dir
+from envs.options import EnvOptions, env_options_of
 
-ALGORITHM = "fast_sac"
-# The "algorithm" tag each of the three scripts writes into its checkpoints, and the script.
-CHECKPOINT_WRITERS = {"fast_td3": "fast_td3.py", "fast_sac": "fast_sac.py", "ppo": "ppo_baseline.py"}
-HPARAMS_PATH = Path(__file__).resolve().parent / "hparams.yaml"
-OTHER_SCRIPTS_PLAIN_KEYS: set[str] = set()  # plain keys of hparams.yaml that only other scripts read
+ALGORITHM = "fast_sac"  # its section in hparams.yaml
 
 
-@dataclass(kw_only=True)
-class Args:
-    """Every field's default comes from hparams.yaml (defaults -> suite -> task)."""
-
-    # --- run ---
-    env: str
-    """task: a MuJoCo Playground name (aliases like T1JoystickRough work), an HBLike-* or
-    HumanoidBench id (h1hand-walk-v0, g1-walk-v0, ...), or any gymnasium id"""
-    seed: int
-    """seed of torch, numpy, python and the envs"""
-    num_envs: int
-    """parallel training envs"""
-    num_eval_envs: int
-    """parallel evaluation envs (a separate env instance; each runs one episode per evaluation)"""
-    total_steps: int
-    """environment steps to train for, summed over all envs, in whole iterations (iterations =
-    total_steps // num_envs, rounded down)"""
-    max_wall_time_s: float
-    """also stop once training has taken this many seconds, summed over resumes (0: no limit);
-    the clock (wall_time_s in metrics.csv) leaves out evaluations and checkpoint writes"""
-    device: Literal["auto", "cpu", "cuda"]
-    """training device; auto picks cuda when available"""
-    out: str | None = None
-    """run directory (config.yaml, metrics.csv, TensorBoard events, checkpoints/); default
-    runs/<env>__fast_sac__<seed>__<time>, or the resumed run's own directory (needed for a checkpoint
-    kept outside one)"""
-    resume: str | None = None
-    """checkpoint to continue from; its config is the base and flags given here override it"""
-    log_interval: int
-    """iterations between metrics rows (with evaluations and checkpoints, the loop's only host syncs)"""
-    eval_interval: int
-    """iterations between evaluations of the deterministic policy tanh(mean) (0: only at the end)"""
-    save_interval: int
-    """iterations between checkpoints (one is always written at the end)"""
+@dataclasses.dataclass(kw_only=True)
+class Args(EnvOptions):  # the env options (--episode-length, ..., --num-workers) are EnvOptions'
+    gamma: float  # discount factor
+    batch_size: int  # transitions per gradient update
+    buffer_size: int  # replay capacity per env: the buffer holds buffer_size x num_envs transitions on the device
+    learning_starts: int  # iterations of data collection (by the first, near-zero-mean policy) before the first update
+    num_updates: int  # critic updates per iteration
+    num_steps: int  # n of the n-step return (it stops at episode ends)
+    tau: float  # soft target update of the critics: target <- target + tau (online - target)
+    critic_lr: float  # critic learning rate at the start of the cosine decay
+    actor_lr: float  # actor learning rate at the start
+    critic_lr_end: float  # critic learning rate at the end (equal to critic_lr: constant)
+    actor_lr_end: float  # actor learning rate at the end
+    weight_decay: float  # AdamW weight decay of the actor and critic optimisers (never of the temperature)
+    max_grad_norm: float  # clip gradient norms to this (0: no clipping)
+    actor_hidden_dims: tuple[int, ...]  # actor MLP widths (the trunk of the mean and log-std heads)
+    critic_hidden_dims: tuple[int, ...]  # MLP widths of each twin critic
+    actor_init_scale: float  # std of both actor heads' last-layer weights: small, mean 0 and log-std mid-range
+    num_atoms: int  # atoms of the C51 support
+    v_min: float  # lowest return on the support (targets below are clamped)
+    v_max: float  # highest return on the support (targets above are clamped)
+    use_cdq: bool  # clipped double Q (off: each critic learns its own target, the actor the mean of both)
+    reward_normalization: bool  # scale rewards by the running std of the discounted return
+    obs_normalization: bool  # normalise observations by running mean and variance
+    policy_frequency: int  # one actor and temperature update every policy_frequency critic updates
+    log_std_min: float  # lower bound of the actor's pre-tanh log-std
+    log_std_max: float  # upper bound (the entropy of tanh(N(0, std)) peaks near std 0.9: above, actions saturate)
+    autotune: bool  # learn the temperature towards the target entropy (off: alpha stays init_alpha)
+    init_alpha: float  # initial (without autotune, fixed) entropy temperature alpha
+    alpha_lr: float  # Adam learning rate of log_alpha (constant)
+    target_entropy_scale: float  # target entropy = target_entropy_scale x (-action_dim) nats
+    overlap: bool  # run each iteration's updates while its env step runs: they see the buffer before that step
+    env: str  # task: a Playground name (aliases like T1JoystickRough work), HBLike-*, HumanoidBench or gymnasium id
+    seed: int  # seed of torch, numpy, python and the envs
+    num_envs: int  # parallel training envs
+    num_eval_envs: int  # parallel evaluation envs, one episode each per evaluation
+    total_steps: int  # env steps to train for, summed over all envs, in whole iterations (rounded down)
+    max_wall_time_s: float  # also stop after this many seconds of training, summed over resumes (0: no limit)
+    device: Literal["auto", "cpu", "cuda"]  # training device; auto: cuda when available
+    out: str | None = None  # run directory (default runs/<env>__fast_sac__<seed>__<time>, or the resumed run's)
+    resume: str | None = None  # checkpoint to continue from: its config is the base, flags given here override it
+    log_interval: int  # iterations between metrics rows
+    eval_interval: int  # iterations between evaluations of the deterministic policy tanh(mean) (0: only at the end)
+    save_interval: int  # iterations between checkpoints (one is always written at the end)
+    # the replay buffer beside checkpoints (GiBs): a stop signal's and a --max-wall-time-s final.pt's, all, or none
     save_buffer: Literal["on_stop", "always", "never"]
-    """also write the replay buffer (<checkpoint>.buffer, only the newest kept) so that --resume
-    continues from the same data: on_stop for a run that stops short of --total-steps, beside the
-    checkpoint a stop signal leaves (preemption, `timeout`, Ctrl-C) and beside final.pt when
-    --max-wall-time-s ended it; always for every checkpoint (each write is buffer_size x num_envs
-    transitions: GiBs). Resumed with an empty buffer, a trained policy can collapse for a while
-    (README, Run directory)"""
-    render_interval: int
-    """iterations between MP4 videos of an evaluation episode (0: none); videos are recorded at
-    evaluations, so a multiple of eval_interval (with eval_interval 0: the final evaluation's)"""
-    compile: Literal["auto", "on", "off"]
-    """torch.compile the update and policy functions; auto: on for CUDA, off for CPU"""
-    amp: Literal["auto", "on", "off"]
-    """bf16 autocast; auto: on for CUDA, off for CPU"""
+    render_interval: int  # iterations between MP4 videos of an evaluation (0: none; a multiple of eval_interval)
+    compile: Literal["auto", "on", "off"]  # torch.compile the updates and the policy; auto: on for CUDA
+    amp: Literal["auto", "on", "off"]  # bf16 autocast; auto: on for CUDA
+    # torch.compile's mode on CUDA ("reduce-overhead" captures CUDA graphs)
     compile_mode: Literal["default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"]
-    """torch.compile mode on CUDA ("reduce-overhead" captures CUDA graphs; "default" does not)"""
-    overlap: bool
-    """run each iteration's updates while its env step runs (on CUDA, on a stream of their own): they
-    learn from the buffer as it was before that step, whose transition goes in after them"""
-    wandb_project: str | None
-    """also log to this Weights & Biases project (needs wandb installed)"""
-
-    # --- env options (a suite that cannot honour one refuses it) ---
-    episode_length: int | None
-    """override the task's episode length in env steps (None: the task's own)"""
-    domain_randomization: bool
-    """Playground: randomise physics per env with the task's domain randomiser"""
-    push_perturbations: bool
-    """Playground: random pushes (T1/G1/Go1 joystick tasks); off as in the report"""
-    tuned_reward: bool
-    """Playground T1/G1: the FastTD3-tuned reward scales (gait figure, sim-to-real)"""
-    physics_impl: str
-    """Playground physics backend: jax (MJX) or warp (needs warp-lang)"""
-    menagerie_path: str | None
-    """MuJoCo Menagerie checkout for robot models (default: $MENAGERIE_PATH)"""
-    num_workers: int | None = None  # = None too: checkpoints from before this field still resume
-    """worker processes for CPU-simulated envs (gymnasium, HBLike, HumanoidBench), each stepping num_envs /
-    num_workers envs; must divide num_envs. None: the largest divisor of num_envs up to the CPU count. The
-    eval envs take the largest divisor of num_eval_envs up to both"""
-
-    # --- algorithm (names shared with fast_td3.py mean the same thing there) ---
-    gamma: float
-    """discount factor"""
-    batch_size: int
-    """transitions per gradient update"""
-    buffer_size: int
-    """replay capacity per env; the buffer holds buffer_size x num_envs transitions on the device"""
-    learning_starts: int
-    """iterations of data collection (with the initial, near-zero-mean policy) before the first update
-    (at least num_steps: a whole n-step window)"""
-    num_updates: int
-    """critic updates per iteration"""
-    num_steps: int
-    """n of the n-step return (stops at episode ends)"""
-    tau: float
-    """soft target update rate of the critics: target <- target + tau (online - target)"""
-    critic_lr: float
-    """critic learning rate at the start"""
-    actor_lr: float
-    """actor learning rate at the start"""
-    critic_lr_end: float
-    """critic learning rate at the end of the cosine decay (equal to critic_lr: constant)"""
-    actor_lr_end: float
-    """actor learning rate at the end of the cosine decay"""
-    weight_decay: float
-    """AdamW weight decay of the actor and critic optimisers (never of the temperature)"""
-    max_grad_norm: float
-    """clip gradient norms to this (0: no clipping)"""
-    actor_hidden_dims: tuple[int, ...]
-    """actor MLP widths (shared trunk of the mean and log-std heads)"""
-    critic_hidden_dims: tuple[int, ...]
-    """critic MLP widths (each of the twin critics)"""
-    actor_init_scale: float
-    """std of the last-layer weights of both actor heads: a small value starts every state at
-    mean 0 and log-std in the middle of [log_std_min, log_std_max]"""
-    num_atoms: int
-    """atoms of the C51 support"""
-    v_min: float
-    """lowest return on the support (targets below are clamped)"""
-    v_max: float
-    """highest return on the support (targets above are clamped)"""
-    use_cdq: bool
-    """clipped double Q: target from the critic with the smaller expected value, actor loss on the
-    smaller of the two expected values (off: each critic's target from its own target critic, and
-    the actor loss on the mean of the two)"""
-    reward_normalization: bool
-    """scale rewards by the running std of the discounted return"""
-    obs_normalization: bool
-    """normalise observations by running mean and variance"""
-    policy_frequency: int
-    """one actor and temperature update every policy_frequency critic updates"""
-    log_std_min: float
-    """lower bound of the actor's pre-tanh log-std"""
-    log_std_max: float
-    """upper bound of the actor's pre-tanh log-std; the entropy of tanh(N(0, std)) peaks near
-    std 0.9 and falls beyond, so std above ~1 only pushes actions onto +-1"""
-    autotune: bool
-    """learn the temperature towards the target entropy (off: alpha stays init_alpha)"""
-    init_alpha: float
-    """initial (or, without autotune, fixed) entropy temperature alpha"""
-    alpha_lr: float
-    """Adam learning rate of log_alpha (constant)"""
-    target_entropy_scale: float
-    """target entropy = target_entropy_scale x (-action_dim) nats (1.0: SAC's usual heuristic)"""
+    wandb_project: str | None  # also log to this Weights & Biases project
 
 
-# ----------------------------------------------------------------------------------------------
-# Configuration: hparams.yaml layers, then the command line; bad input stops before any output.
-# ----------------------------------------------------------------------------------------------
-
-
-class ConfigError(ValueError):
-    """Bad hyperparameters or checkpoint; the message names the problem and the fix."""
-
-
-class NothingToTrain(ConfigError):
-    """A finished run resumed without more steps or time; the message names the flag to raise, and
-    ``flag`` is that flag (``--total-steps`` or ``--max-wall-time-s``), for callers that set it
-    themselves (scripts/reproduce.py)."""
-
-    def __init__(self, message: str, flag: str):
-        super().__init__(message)
-        self.flag = flag
-
-
-def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
-    """Merges defaults -> suites.<suite> -> tasks.<env> for this script (see hparams.yaml)."""
-    path = path or HPARAMS_PATH
-    with open(path) as f:
-        try:
-            spec = yaml.safe_load(f)
-        except yaml.YAMLError as error:
-            raise ConfigError(f"{path.name} is not valid YAML ({' '.join(str(error).split())}); fix it "
-                              f"(`git diff {path.name}` shows what changed)") from None
-
-    def mapping(value, where: str) -> dict:
-        if value is not None and not isinstance(value, dict):
-            raise ConfigError(f"{path.name}: {where} must map keys to values, not be a {type(value).__name__}; "
-                              "check its indentation")
-        return value or {}
-
-    spec = mapping(spec, "the file")
-    script_names = {"fast_td3", "fast_sac", "ppo"}
-    fields = {f.name for f in dataclasses.fields(Args)}
-    config: dict = {}
-    suites, tasks = mapping(spec.get("suites"), "suites"), mapping(spec.get("tasks"), "tasks")
-    layers = [("defaults", spec.get("defaults")), (f"suites.{suite}", suites.get(suite)),
-              (f"tasks.{env_name}", tasks.get(env_name))]
-    for where, layer in layers:
-        layer = mapping(layer, where)
-        # plain keys are every script's (but OTHER_SCRIPTS_PLAIN_KEYS), so one this script does not
-        # know is a typo; within a layer this script's own section wins over them, wherever it stands
-        plain = {key: value for key, value in layer.items() if key not in script_names}
-        unknown = sorted(set(plain) - fields - OTHER_SCRIPTS_PLAIN_KEYS)
-        if unknown:
-            raise ConfigError(f"{path.name}: {where} has keys {unknown} that {ALGORITHM}.py does not read; fix "
-                              "their spelling, or move a key of one script into that script's section")
-        config.update({key: value for key, value in plain.items() if key in fields})
-        section = mapping(layer.get(ALGORITHM), f"{where}.{ALGORITHM}")
-        unknown = sorted(set(section) - fields)
-        if unknown:
-            raise ConfigError(f"{path.name}: {where}.{ALGORITHM} has unknown keys {unknown}; remove them")
-        config.update(section)
-    return config
-
-
-def _type_ok(value, hint) -> bool:
-    origin, params = typing.get_origin(hint), typing.get_args(hint)
-    if origin is typing.Union or origin is types.UnionType:  # Optional[X] or X | None
-        return any(_type_ok(value, p) for p in params)
-    if origin is Literal:
-        return value in params
-    if origin is tuple:
-        return isinstance(value, (list, tuple)) and all(_type_ok(v, params[0]) for v in value)
-    if hint is type(None):
-        return value is None
-    if hint is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    if hint is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    return isinstance(value, hint)
-
-
-def check_types(config: dict, source: str) -> dict:
-    hints = typing.get_type_hints(Args)
-    for key, value in config.items():
-        if key not in hints:
-            raise ConfigError(f"{source}: unknown key {key!r}; remove it")
-        if not _type_ok(value, hints[key]):
-            # PyYAML follows YAML 1.1, where a float with an exponent needs a dot and a signed exponent
-            as_text = isinstance(value, str) and "e" in value.lower() and _is_number(value)
-            fix = "; YAML reads 3e-4 or 1.0e3 as text: write 3.0e-4 or 1.0e+3" if as_text else ""
-            raise ConfigError(f"{source}: {key} must be {hints[key]}, got {value!r}{fix}")
-        if typing.get_origin(hints[key]) is tuple:
-            config[key] = tuple(value)
-    missing = [f.name for f in dataclasses.fields(Args) if f.name not in config and f.default is dataclasses.MISSING]
-    if missing:
-        raise ConfigError(f"{source}: no value for {missing}; add them to hparams.yaml")
-    return config
-
-
-def env_options_of(args: Args) -> dict:
-    return dict(
-        episode_length=args.episode_length,
-        domain_randomization=args.domain_randomization,
-        push_perturbations=args.push_perturbations,
-        tuned_reward=args.tuned_reward,
-        physics_impl=args.physics_impl,
-        menagerie_path=args.menagerie_path,
-        num_workers=args.num_workers,
-    )
-
-
-def validate(args: Args) -> None:
-    """Impossible values, each with the fix."""
-    # NaN passes every comparison below that it is not the first operand of, and inf learning
-    # rates, supports or noise scales turn the first update into NaNs far from the flag. (inf is
-    # a limit's "none" for the wall-clock budget and gradient clipping; NaN is refused below.)
-    for field in dataclasses.fields(args):
-        value = getattr(args, field.name)
-        if isinstance(value, float) and not math.isfinite(value) and not (
-                value == math.inf and field.name in ("max_wall_time_s", "max_grad_norm")):
-            raise ConfigError(f"--{field.name.replace('_', '-')} must be a finite number, got {value}")
-    checks = [
-        (0 <= args.seed < 2**32, f"--seed must be in [0, 2**32), got {args.seed}"),
-        (args.num_envs > 0, f"--num-envs must be positive, got {args.num_envs}"),
-        (args.num_eval_envs > 0, f"--num-eval-envs must be positive, got {args.num_eval_envs}"),
-        (args.total_steps >= args.num_envs, "--total-steps must cover at least one iteration (>= num_envs)"),
-        (args.max_wall_time_s >= 0, f"--max-wall-time-s must be >= 0 (0: no limit), got {args.max_wall_time_s}"),
-        (args.buffer_size > 0, f"--buffer-size must be positive, got {args.buffer_size}"),
-        (args.batch_size > 0, f"--batch-size must be positive, got {args.batch_size}"),
-        (
-            args.batch_size <= args.buffer_size * args.num_envs,
-            f"--batch-size {args.batch_size} is larger than the replay buffer holds "
-            f"(buffer_size x num_envs = {args.buffer_size * args.num_envs}); lower it or raise --buffer-size",
-        ),
-        (args.v_min < args.v_max, f"--v-min ({args.v_min}) must be below --v-max ({args.v_max})"),
-        (args.num_atoms >= 2, f"--num-atoms must be at least 2, got {args.num_atoms}"),
-        (args.num_steps >= 1, f"--num-steps must be at least 1, got {args.num_steps}"),
-        (args.learning_starts >= 0, f"--learning-starts must be >= 0, got {args.learning_starts}"),
-        (args.num_steps <= args.buffer_size, "--num-steps must not exceed --buffer-size"),
-        (args.num_updates >= 1, f"--num-updates must be at least 1, got {args.num_updates}"),
-        (args.policy_frequency >= 1, f"--policy-frequency must be at least 1, got {args.policy_frequency}"),
-        (0.0 < args.gamma <= 1.0, f"--gamma must be in (0, 1], got {args.gamma}"),
-        (0.0 < args.tau <= 1.0, f"--tau must be in (0, 1], got {args.tau}"),
-        (
-            args.log_std_min < args.log_std_max,
-            f"--log-std-min ({args.log_std_min}) must be below --log-std-max ({args.log_std_max})",
-        ),
-        (args.init_alpha > 0.0, f"--init-alpha must be positive (alpha = exp(log_alpha)), got {args.init_alpha}"),
-        (min(args.critic_lr, args.actor_lr, args.critic_lr_end, args.actor_lr_end, args.alpha_lr) >= 0,
-         "learning rates must be >= 0"),
-        (len(args.actor_hidden_dims) > 0 and len(args.critic_hidden_dims) > 0, "hidden dims must not be empty"),
-        (min(args.actor_hidden_dims + args.critic_hidden_dims, default=1) > 0, "hidden dims must be positive"),
-        (args.weight_decay >= 0, f"--weight-decay must be >= 0, got {args.weight_decay}"),
-        (args.max_grad_norm >= 0, f"--max-grad-norm must be >= 0 (0: no clipping), got {args.max_grad_norm}"),
-        (args.actor_init_scale >= 0, f"--actor-init-scale must be >= 0, got {args.actor_init_scale}"),
-        (min(args.log_interval, args.eval_interval, args.save_interval, args.render_interval) >= 0,
-         "intervals must be >= 0"),
-        (not (args.render_interval and args.eval_interval) or args.render_interval % args.eval_interval == 0,
-         f"--render-interval {args.render_interval} must be a multiple of --eval-interval {args.eval_interval}: "
-         "videos are recorded at evaluations"),
-    ]
-    for ok, message in checks:
-        if not ok:
-            raise ConfigError(message)
-    if args.device == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("--device cuda was asked for but torch sees no CUDA device; use --device cpu")
-    if args.wandb_project and importlib.util.find_spec("wandb") is None:
-        raise ConfigError("--wandb-project needs wandb, which is not installed: pip install -e '.[wandb]'")
-    check_env_options(args.env, num_envs=args.num_envs, **env_options_of(args))
-    # A resumed run continues in its checkpoint's run directory (<run>/checkpoints/<file>.pt beside
-    # <run>/config.yaml, which every run writes as it starts), unless --out names another; a
-    # checkpoint kept anywhere else has no run directory of its own, and its grandparent folder may
-    # be another run's or none.
-    in_checkpoints = bool(args.resume) and Path(os.path.abspath(args.resume)).parent.name == "checkpoints"
-    in_run_dir = in_checkpoints and (run_dir_of(args.resume) / "config.yaml").is_file()
-    # a checkpoints/ folder without config.yaml beside it: a copy of a run without it, or a folder
-    # merely named so
-    no_config = in_checkpoints and not in_run_dir
-    if args.resume and not in_run_dir and not args.out:
-        if no_config:
-            raise ConfigError(f"{args.resume} is in a checkpoints/ folder without a config.yaml beside it (every run "
-                              "writes one as it starts), so there is no run to continue; pass --out DIR for the "
-                              "resumed run")
-        raise ConfigError(f"{args.resume} is not in a run directory's checkpoints/ folder (beside its config.yaml), "
-                          "so there is no run to continue; pass --out DIR for the resumed run")
-    if args.out:  # a resume may continue its own run directory, never write into another run's
-        existing = Path(args.out)
-        nearest = next(p for p in (existing.absolute(), *existing.absolute().parents) if p.exists())
-        if not (nearest.is_dir() and os.access(nearest, os.W_OK | os.X_OK)):
-            raise ConfigError(f"--out {args.out} cannot be created: {nearest} is not a writable directory; "
-                              "pass another --out")
-        own_run = in_run_dir and existing.resolve() == run_dir_of(args.resume)
-        if not own_run and ((existing / "metrics.csv").exists() or any((existing / "checkpoints").glob("*.pt"))):
-            if no_config and existing.resolve() == run_dir_of(args.resume):  # continuing it is what was asked
-                raise ConfigError(f"--out {args.out} holds {args.resume}'s run but no config.yaml, so it cannot be "
-                                  f"told from another run's folder; put back {existing / 'config.yaml'} (the resumed "
-                                  "run rewrites it) to continue there, or pass a new --out")
-            resume = f"--resume {existing / 'checkpoints'}/<checkpoint>.pt"
-            writer = checkpoint_writer(existing)
-            if writer not in (None, "fast_sac.py"):  # another script's run: its own --resume continues it
-                resume = f"python {writer} {resume}"
-            raise ConfigError(f"--out {args.out} already holds a run; continue it with {resume}, or pass a new --out")
-
-
-# What the networks' shapes and inputs depend on (obs_normalization: they learnt on normalised
-# observations; reward_normalization: the critics learnt returns on that scale; log_std_min/max:
-# the actor's log-std head maps onto them, so new bounds change its policy), actor_init_scale,
-# which only a new run's first weights use, and num_envs, which turns the iteration counter into
-# env steps (step_<env steps>.pt, metrics.csv): a resumed run must keep them.
-FIXED_ON_RESUME = ("env", "num_envs", "actor_hidden_dims", "critic_hidden_dims", "num_atoms", "v_min", "v_max",
-                   "obs_normalization", "reward_normalization", "actor_init_scale", "log_std_min", "log_std_max")
-
-
-def checkpoint_writer(run_dir: Path) -> str | None:
-    """The script that wrote the checkpoints in run_dir/checkpoints (None: none is readable)."""
-    for path in sorted((run_dir / "checkpoints").glob("*.pt")):
-        with contextlib.suppress(Exception):  # a checkpoint being written, or not one at all
-            return CHECKPOINT_WRITERS[torch.load(path, map_location="cpu", weights_only=False, mmap=True)["algorithm"]]
-    return None
-
-
-def run_dir_of(checkpoint_path: str | Path) -> Path:
-    """The run directory a checkpoint belongs to: checkpoints are written to <run>/checkpoints/. Read
-    from the path as given, so that a checkpoints/ folder (or file) linked from elsewhere still
-    belongs to the run that links it."""
-    return Path(os.path.abspath(checkpoint_path)).parent.parent.resolve()
-
-
-def load_checkpoint(path: str | Path) -> dict:
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as error:  # unreadable, truncated or not a torch file
-        raise ConfigError(f"cannot read checkpoint {path}: {error}; pass a file written by fast_sac.py") from None
-    tag = checkpoint.get("algorithm") if isinstance(checkpoint, dict) else None
-    if tag != ALGORITHM:
-        if isinstance(tag, str) and tag in CHECKPOINT_WRITERS:
-            writer = CHECKPOINT_WRITERS[tag]
-            raise ConfigError(f"{path} was written by {writer}, not fast_sac.py; resume it with "
-                              f"python {writer} --resume {path}")
-        raise ConfigError(f"{path} is not a fast_sac.py checkpoint; pass a file from <run>/checkpoints/")
-    # save_checkpoint's layout: a file with the tag but without it (made or edited by hand) would
-    # otherwise fail deep in train(), after the envs have started
-    layout = {"config": dict, "agent": dict, "counters": dict, "rng": dict}
-    broken = [key for key, kind in layout.items() if not isinstance(checkpoint.get(key), kind)]
-    if not broken and not isinstance(checkpoint["counters"].get("iteration"), int):
-        broken = ["counters.iteration"]
-    if broken:
-        raise ConfigError(f"{path} is not a complete fast_sac.py checkpoint (no {', '.join(broken)}); "
-                          "pass a file from <run>/checkpoints/")
-    buffer_path = Path(path).with_suffix(".buffer")
-    if buffer_path.exists():  # mapped, not read: train() copies it into the buffer it allocates
-        try:
-            replay = torch.load(buffer_path, map_location="cpu", weights_only=True, mmap=True)
-        except Exception as error:
-            raise ConfigError(f"cannot read replay buffer {buffer_path}: {error}; "
-                              "delete it to resume with an empty buffer") from None
-        if not (isinstance(replay, dict) and replay.get("algorithm") == ALGORITHM
-                and isinstance(replay.get("steps_written"), int) and replay["steps_written"] >= 0
-                and all(torch.is_tensor(replay.get(key)) for key in ReplayBuffer.FIELDS)):
-            raise ConfigError(f"{buffer_path} is not a fast_sac.py replay buffer; "
-                              "delete it to resume with an empty buffer")
-        checkpoint["replay_buffer"] = replay
-    return checkpoint
-
-
-def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
-    """Resolves hparams.yaml for --env (or the checkpoint's config for --resume), then the CLI.
-
-    Returns the arguments and the loaded checkpoint (None for a fresh run).
-    """
-    argv = list(sys.argv[1:] if argv is None else argv)
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--env")
-    pre.add_argument("--resume")
-    known, _ = pre.parse_known_args(argv)
-    checkpoint = None
-    if known.resume:
-        checkpoint = load_checkpoint(known.resume)
-        # A checkpoint from an older version of this file may lack fields added since: they take
-        # hparams.yaml's values for its env. Renamed or removed ones are refused by check_types.
-        saved = dict(checkpoint["config"])
-        canonical, suite = resolve_env(saved.get("env", ""))
-        base = check_types({**load_layers(canonical, suite), **saved}, f"checkpoint {known.resume}")
-        base["resume"] = known.resume
-        # The run continues beside its checkpoint, wherever the run directory has been copied or
-        # moved since: the saved --out names where it was written, and would send the resumed run
-        # back there, over that directory's files.
-        base["out"] = None
-    elif known.env:
-        canonical, suite = resolve_env(known.env)
-        base = check_types({**load_layers(canonical, suite), "env": canonical}, HPARAMS_PATH.name)
-    elif any(flag in argv for flag in ("-h", "--help")):
-        base = check_types({**load_layers("", ""), "env": "<required>"}, HPARAMS_PATH.name)
-    else:
-        raise ConfigError("pass --env NAME (for example --env T1JoystickRough) or --resume CHECKPOINT")
-    args = tyro.cli(Args, args=argv, default=Args(**base), prog="fast_sac.py", description=__doc__)
-    if known.env:
-        args.env = resolve_env(args.env)[0]
-    if checkpoint is not None:
-        for key in FIXED_ON_RESUME:
-            saved = base[key]  # the checkpoint's (hparams.yaml's where an older checkpoint lacks it)
-            if getattr(args, key) != saved:
-                flag = f"--{key.replace('_', '-')}"
-                # the checkpoint's value as it would be typed: --critic-hidden-dims 512 256, --no-obs-normalization
-                if isinstance(saved, bool):
-                    typed = flag if saved else f"--no-{flag[2:]}"
-                else:
-                    typed = f"{flag} {' '.join(map(str, saved)) if isinstance(saved, tuple) else saved}"
-                raise ConfigError(f"{flag} cannot change on resume (the checkpoint has {typed}); "
-                                  "start a new run instead")
-        # The checkpoint's log_alpha is what a resumed run goes on from: a new --init-alpha would
-        # be silently ignored.
-        if args.init_alpha != base["init_alpha"]:
-            raise ConfigError(f"--init-alpha only sets a new run's starting temperature; a resumed run goes on "
-                              f"from the checkpoint's alpha (it started at {base['init_alpha']}): drop the flag, "
-                              "or start a new run")
-    validate(args)
-    # final.pt's run is done, its final evaluation logged: resumed without more steps or time, it
-    # would only write its files again. (A step_*.pt with the training done owes that evaluation.)
-    if checkpoint is not None and Path(args.resume).name == "final.pt":
-        counters = {"wall_time_s": 0.0, **checkpoint["counters"]}
-        per_iteration, iteration = args.num_envs, counters["iteration"]
-        if max(1, args.total_steps // per_iteration) <= iteration:
-            raise NothingToTrain(f"nothing to train: {args.resume} is at iteration {iteration} "
-                                 f"({iteration * per_iteration} env steps) and --total-steps is {args.total_steps}; "
-                                 "pass a --total-steps of at least "
-                                 f"{(iteration + 1) * per_iteration} (one more iteration) to continue", "--total-steps")
-        if args.max_wall_time_s and counters["wall_time_s"] >= args.max_wall_time_s:
-            raise NothingToTrain(f"nothing to train: {args.resume} has trained for {counters['wall_time_s']:.4g} s and "
-                                 f"--max-wall-time-s is {args.max_wall_time_s:g}; pass a larger --max-wall-time-s "
-                                 "(or 0: no limit) to continue", "--max-wall-time-s")
-    return args, checkpoint
-
-
-# ----------------------------------------------------------------------------------------------
-# Networks
-# ----------------------------------------------------------------------------------------------
-
+# ===== Networks and the C51 projection =====
 
 def squashed_gaussian_log_prob(pre_tanh: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
-    """log density of the action a = tanh(u), u ~ N(mean, exp(log_std)), summed over action dims.
-
-    Change of variables: log p(a) = log N(u) - log|da/du| = log N(u) - log(1 - tanh(u)^2), with
-    log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), which stays finite where tanh(u) rounds to
-    +-1 (the usual log(1 - a^2 + 1e-6) caps the correction instead and biases log_pi there).
-    """
+    """log p(a) of a = tanh(u), u ~ N(mean, exp(log_std)), summed over action dims: log N(u) - log(1 - tanh(u)^2),
+    with log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), finite where tanh(u) rounds to +-1 (the usual
+    log(1 - a^2 + 1e-6) caps the correction instead, and biases log_pi there)."""
     z = (pre_tanh - mean) * torch.exp(-log_std)
     log_normal = -0.5 * z.pow(2) - log_std - 0.5 * math.log(2.0 * math.pi)
-    log_det = 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
-    return (log_normal - log_det).sum(-1)
+    return (log_normal - 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))).sum(-1)
 
 
 class Actor(nn.Module):
-    """Tanh-squashed Gaussian policy: MLP trunk with ReLU, then a mean head and a log-std head.
+    """Tanh-squashed Gaussian policy: an MLP trunk with ReLU, then a mean head and a log-std head.
 
-    The log-std is bounded smoothly by tanh rescaling onto [log_std_min, log_std_max] (no dead
-    gradient at a hard clamp). The defaults [-5, 0] do two things. The upper bound std 1 sits just
-    above where the entropy of tanh(N(0, std)) peaks (std ~0.9): a larger std only saturates actions
-    at +-1 (bang-bang control, rough on a humanoid) while *lowering* the squashed entropy, so plain
-    SAC's bound of 2 (std 7.4) adds nothing the temperature asks for. With a small
-    ``actor_init_scale`` every state starts at the middle of the range, log-std -2.5 (std 0.08):
-    about where a tanh-Gaussian meets the default target entropy of -1 nat per action dim (std
-    0.09), so the temperature starts with no large correction to make in either direction.
-    """
+    The log-std is squashed smoothly onto [log_std_min, log_std_max] (no dead gradient at a clamp). The upper bound
+    0 (std 1) sits just above where the entropy of tanh(N(0, std)) peaks (std ~0.9): a larger std only saturates
+    actions at +-1 while lowering the squashed entropy. With a small ``actor_init_scale`` every state starts mid-range,
+    at log-std -2.5 (std 0.08), near where a tanh-Gaussian meets the default target entropy of -1 nat per action."""
 
-    def __init__(
-        self,
-        num_obs: int,
-        num_actions: int,
-        hidden_dims: tuple[int, ...],
-        init_scale: float,
-        log_std_min: float,
-        log_std_max: float,
-    ):
+    def __init__(self, num_obs, num_actions, hidden_dims, init_scale, log_std_min, log_std_max):
         super().__init__()
-        layers, width = [], num_obs
-        for hidden in hidden_dims:
-            layers += [nn.Linear(width, hidden), nn.ReLU()]
-            width = hidden
+        widths = (num_obs, *hidden_dims)
+        layers = [layer for a, b in zip(widths, widths[1:]) for layer in (nn.Linear(a, b), nn.ReLU())]
         self.trunk = nn.Sequential(*layers)
-        self.mean_head = nn.Linear(width, num_actions)
-        self.log_std_head = nn.Linear(width, num_actions)
-        # Near-zero initial means: a humanoid that starts by flailing falls at once.
-        for head in (self.mean_head, self.log_std_head):
+        self.mean_head, self.log_std_head = nn.Linear(widths[-1], num_actions), nn.Linear(widths[-1], num_actions)
+        for head in (self.mean_head, self.log_std_head):  # near-zero first means: a flailing humanoid falls
             nn.init.normal_(head.weight, 0.0, init_scale)
             nn.init.zeros_(head.bias)
         self.log_std_min, self.log_std_max = log_std_min, log_std_max
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Returns the pre-tanh mean and log-std, [batch, num_actions] each, in float32."""
+        """The pre-tanh mean and log-std, [batch, num_actions] each, in float32."""
         features = self.trunk(obs)
-        mean = self.mean_head(features).float()
         squashed = torch.tanh(self.log_std_head(features).float())
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (squashed + 1.0)
-        return mean, log_std
+        return self.mean_head(features).float(), log_std
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Reparameterised sample a = tanh(mean + std * eps) and its log-prob [batch]."""
+        """A reparameterised sample a = tanh(mean + std * eps) and its log-prob [batch]."""
         mean, log_std = self(obs)
         pre_tanh = mean + torch.exp(log_std) * torch.randn_like(mean)
         return torch.tanh(pre_tanh), squashed_gaussian_log_prob(pre_tanh, mean, log_std)
@@ -612,159 +153,105 @@ class Actor(nn.Module):
 
 
 class EnsembleLinear(nn.Module):
-    """``num_members`` independent linear layers evaluated in one batched matmul."""
+    """``num_members`` independent linear layers in one bmm: [(members,) batch, in] -> [members, batch, out]."""
 
     def __init__(self, num_members: int, in_features: int, out_features: int):
         super().__init__()
-        bound = 1.0 / math.sqrt(in_features)  # nn.Linear's default initialisation, per member
+        bound = 1.0 / math.sqrt(in_features)  # nn.Linear's initialisation, per member
         self.weight = nn.Parameter(torch.empty(num_members, in_features, out_features).uniform_(-bound, bound))
         self.bias = nn.Parameter(torch.empty(num_members, 1, out_features).uniform_(-bound, bound))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # x: [batch, in] (shared by all members) or [members, batch, in] -> [members, batch, out].
-        weight = self.weight
-        # Rows of an odd width (T1's critic input is 180 + 23 = 203) are not 16-byte aligned in bf16,
-        # and cuBLAS then picks a pre-Hopper kernel (an H200 profile: cutlass_75_*, 2 calls, 23% of
-        # the critic update for a tenth of its arithmetic). Zero-padding the input and the weight to
-        # a multiple of 8 adds exact zeros to every sum; the parameter keeps its shape.
-        pad = -weight.shape[1] % 8
+        # Rows of an odd width (T1's critic input, 203) are unaligned in bf16 and cuBLAS picks a slow kernel: padding
+        # adds exact zeros. Expanded, a shared input spares a copy; added after bmm, the bias fuses into the ReLU.
+        weight, pad = self.weight, -self.weight.shape[1] % 8
         if pad:
-            x = nn.functional.pad(x, (0, pad))
-            weight = nn.functional.pad(weight, (0, 0, 0, pad))
-        # A shared input is broadcast explicitly: given a 2-D input that needs gradients (the actor
-        # update's actions), matmul folds the members into one transposed mm and copies its output.
-        # The bias is added after bmm rather than through baddbmm: compiled, the add fuses into the
-        # ReLU that follows, while baddbmm first copies the broadcast bias into its output.
-        if x.dim() == 2:
-            x = x.expand(weight.shape[0], *x.shape)
-        return torch.bmm(x, weight) + self.bias
+            x, weight = nn.functional.pad(x, (0, pad)), nn.functional.pad(weight, (0, 0, 0, pad))
+        return torch.bmm(x.expand(weight.shape[0], *x.shape) if x.dim() == 2 else x, weight) + self.bias
 
 
 class DistributionalTwinCritic(nn.Module):
-    """Twin C51 critics: logits over ``num_atoms`` returns on a fixed support, for each critic."""
+    """Twin C51 critics: logits [num_critics, batch, num_atoms] over a fixed support of returns."""
 
     def __init__(self, num_obs, num_actions, hidden_dims, num_atoms, v_min, v_max, num_critics=2):
         super().__init__()
-        layers, width = [], num_obs + num_actions
-        for hidden in hidden_dims:
-            layers += [EnsembleLinear(num_critics, width, hidden), nn.ReLU()]
-            width = hidden
-        self.net = nn.Sequential(*layers, EnsembleLinear(num_critics, width, num_atoms))
+        widths = (num_obs + num_actions, *hidden_dims)
+        layers = [layer for a, b in zip(widths, widths[1:]) for layer in (EnsembleLinear(num_critics, a, b), nn.ReLU())]
+        self.net = nn.Sequential(*layers, EnsembleLinear(num_critics, widths[-1], num_atoms))
         self.register_buffer("support", torch.linspace(v_min, v_max, num_atoms))
 
     def forward(self, critic_obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Returns logits [num_critics, batch, num_atoms]."""
         return self.net(torch.cat([critic_obs, actions], dim=-1))
 
     def expected_value(self, logits: torch.Tensor) -> torch.Tensor:
         return (torch.softmax(logits.float(), dim=-1) * self.support).sum(-1)
 
 
-def project_distribution(
-    next_probs: torch.Tensor,
-    rewards: torch.Tensor,
-    bootstrap: torch.Tensor,
-    discount: torch.Tensor,
-    support: torch.Tensor,
-) -> torch.Tensor:
-    """C51 projection of r + bootstrap * discount * z onto the critic's support (evenly spaced
-    atoms from v_min = support[0] to v_max = support[-1]).
-
-    next_probs [batch, num_atoms], or [critics, batch, num_atoms] for one target per critic;
-    rewards, bootstrap (0/1), discount [batch]. Each atom's mass is split between the two support
-    points around its target in proportion to closeness; targets outside [v_min, v_max] are clamped
-    onto the end points. Total mass is conserved exactly.
-    """
-    num_atoms = support.shape[0]
-    v_min, v_max = support[0], support[-1]
-    delta_z = (v_max - v_min) / (num_atoms - 1)
+def project_distribution(next_probs, rewards, bootstrap, discount, support) -> torch.Tensor:
+    """C51 projection of r + bootstrap * discount * z onto the evenly spaced support: each atom's mass (next_probs
+    [batch, atoms], or [critics, batch, atoms]) is split between the two support points around its target by
+    closeness; targets outside [v_min, v_max] land on the end points. The total mass is conserved exactly."""
+    num_atoms, v_min, v_max = support.shape[0], support[0], support[-1]
     target_z = rewards.unsqueeze(-1) + (bootstrap * discount).unsqueeze(-1) * support
-    position = ((target_z.clamp(v_min, v_max) - v_min) / delta_z).clamp(0, num_atoms - 1)
-    # lower is at most num_atoms - 2 so that lower + 1 always exists; an atom that lands exactly on
-    # a support point then gives all its mass to one of the two (weight 1 and 0), none is lost.
+    position = ((target_z.clamp(v_min, v_max) - v_min) / ((v_max - v_min) / (num_atoms - 1))).clamp(0, num_atoms - 1)
+    # lower <= num_atoms - 2, so that lower + 1 exists: a target on a support point gives it all its mass
     lower = position.floor().clamp(max=num_atoms - 2)
-    upper_weight = position - lower
-    lower_index = lower.long().expand(next_probs.shape)  # the same atoms' targets for every critic
+    upper_weight, lower_index = position - lower, lower.long().expand(next_probs.shape)  # the same for every critic
     projected = torch.zeros_like(next_probs)
     projected.scatter_add_(-1, lower_index, next_probs * (1.0 - upper_weight))
-    projected.scatter_add_(-1, lower_index + 1, next_probs * upper_weight)
-    return projected
+    return projected.scatter_add_(-1, lower_index + 1, next_probs * upper_weight)
 
 
-# ----------------------------------------------------------------------------------------------
-# Replay and normalisation
-# ----------------------------------------------------------------------------------------------
-
-
-def free_memory(device: torch.device) -> int | None:
-    """Bytes free on ``device``: the CUDA allocator's, or the host's available memory (Linux's
-    MemAvailable; a container's or cluster job's own memory limit may be lower); None where unknown.
-    A CPU allocation larger than this fails with the allocator's traceback, or is overcommitted and
-    killed later."""
-    if device.type == "cuda":
-        return torch.cuda.mem_get_info(device)[0]
-    if device.type == "cpu":
-        with contextlib.suppress(OSError, ValueError, StopIteration), open("/proc/meminfo") as f:
-            return 1024 * int(next(line for line in f if line.startswith("MemAvailable:")).split()[1])
-    return None
-
+# ===== Replay buffer and normalisers =====
 
 class ReplayBuffer:
-    """Per-env ring buffers on the training device, sampled as n-step transitions.
+    """Per-env rings of ``capacity`` steps on the training device, all written once per iteration, sampled as
+    n-step windows: discounted rewards up to the window's first episode end, then (unless that episode
+    terminated) a bootstrap from the next observation stored there, a finished episode's final one."""
 
-    Each env has its own ring of ``capacity`` steps, all written together once per iteration, so
-    consecutive slots of one env's ring are consecutive steps of that env. A sample picks an env
-    and a start step whose n-step window is already written, sums discounted rewards up to the
-    first episode end in the window, and bootstraps from the next observation stored at the
-    window's last step (the final observation of a finished episode, never the next episode's
-    first one), except where that episode terminated.
-    """
-
-    @staticmethod
-    def layout(num_obs: int, num_critic_obs: int, num_actions: int) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
-        """Each stored field's shape per transition and its dtype. The next observations are stored,
-        not read from the following slot, because a finished episode's is its final observation."""
-        return {
-            "obs": ((num_obs,), torch.float32), "critic_obs": ((num_critic_obs,), torch.float32),
-            "next_obs": ((num_obs,), torch.float32), "next_critic_obs": ((num_critic_obs,), torch.float32),
-            "actions": ((num_actions,), torch.float32), "rewards": ((), torch.float32),
-            "dones": ((), torch.bool), "terminations": ((), torch.bool),
-        }
-
-    FIELDS = tuple(layout(0, 0, 0))
+    FIELDS = ("obs", "critic_obs", "next_obs", "next_critic_obs", "actions", "rewards", "dones", "terminations")
 
     def __init__(self, num_envs, capacity, num_obs, num_critic_obs, num_actions, device):
         self.num_envs, self.capacity, self.device = num_envs, capacity, torch.device(device)
-        layout = self.layout(num_obs, num_critic_obs, num_actions)
-        needed = num_envs * capacity * sum(math.prod(size) * dtype.itemsize for size, dtype in layout.values())
-        free = free_memory(self.device)
-        if free is not None and needed > free:
-            raise ConfigError(
-                f"the replay buffer ({num_envs} envs x {capacity} steps) needs {needed / 2**30:.1f} GiB but "
-                f"{self.device} has {free / 2**30:.1f} GiB free; lower --buffer-size to at most "
-                f"{int(capacity * free / needed)} or use fewer --num-envs")
-        for key, (size, dtype) in layout.items():  # self.obs, self.critic_obs, ..., self.terminations
-            setattr(self, key, torch.zeros(num_envs, capacity, *size, dtype=dtype, device=device))
-        self.steps_written = 0  # per env; a host counter, so sampling needs no device sync
+        self.steps_written = 0  # per env; a host counter: sampling needs no device sync
+        widths = (num_obs, num_critic_obs, num_obs, num_critic_obs, num_actions)
+        layout = {key: ((width,), torch.float32) for key, width in zip(self.FIELDS, widths)}
+        layout.update(rewards=((), torch.float32), dones=((), torch.bool), terminations=((), torch.bool))
+        needed = num_envs * capacity * sum(math.prod(shape) * dtype.itemsize for shape, dtype in layout.values())
+        if (free := free_memory(self.device)) is not None and needed > free:
+            raise ConfigError(f"the replay buffer ({num_envs} envs x {capacity} steps) needs {needed / 2**30:.1f} GiB "
+                              f"but {self.device} has {free / 2**30:.1f} GiB free; lower --buffer-size to at most "
+                              f"{int(capacity * free / needed)} or use fewer --num-envs")
+        for key, (shape, dtype) in layout.items():
+            setattr(self, key, torch.zeros(num_envs, capacity, *shape, dtype=dtype, device=device))
 
-    def extend(self, obs, critic_obs, actions, rewards, dones, time_outs, next_obs, next_critic_obs):
-        slot = self.steps_written % self.capacity
-        self.obs[:, slot] = obs
-        self.critic_obs[:, slot] = critic_obs
-        self.actions[:, slot] = actions
-        self.rewards[:, slot] = rewards
-        self.dones[:, slot] = dones
-        self.terminations[:, slot] = dones & ~time_outs
-        self.next_obs[:, slot] = next_obs
-        self.next_critic_obs[:, slot] = next_critic_obs
+    def extend(self, obs, critic_obs, actions, rewards, dones, time_outs, next_obs, next_critic_obs) -> None:
+        step = dict(obs=obs, critic_obs=critic_obs, next_obs=next_obs, next_critic_obs=next_critic_obs,
+                    actions=actions, rewards=rewards, dones=dones, terminations=dones & ~time_outs)
+        for key, value in step.items():
+            getattr(self, key)[:, self.steps_written % self.capacity] = value
         self.steps_written += 1
 
+    def sample(self, batch_size: int, num_steps: int, gamma: float) -> dict[str, torch.Tensor]:
+        oldest = max(0, self.steps_written - self.capacity)
+        assert self.steps_written - oldest >= num_steps, "sample() before num_steps iterations were written"
+        env = torch.randint(0, self.num_envs, (batch_size,), device=self.device)
+        start = torch.randint(oldest, self.steps_written - num_steps + 1, (batch_size,), device=self.device)
+        window = (start.unsqueeze(1) + torch.arange(num_steps, device=self.device)) % self.capacity  # [batch, n]
+        dones = self.dones[env.unsqueeze(1), window]
+        alive = (dones.cumsum(1) - dones.long()) == 0  # step k counts while no episode ended before it
+        discounts = gamma ** torch.arange(num_steps, device=self.device, dtype=torch.float32)
+        last = torch.where(dones.any(1), dones.long().argmax(1), num_steps - 1)  # the first episode end, else n - 1
+        first, last_slot = window[:, 0], window.gather(1, last.unsqueeze(1)).squeeze(1)
+        return {"obs": self.obs[env, first], "critic_obs": self.critic_obs[env, first],
+                "actions": self.actions[env, first],
+                "rewards": (self.rewards[env.unsqueeze(1), window] * alive * discounts).sum(1),
+                "next_obs": self.next_obs[env, last_slot], "next_critic_obs": self.next_critic_obs[env, last_slot],
+                "bootstrap": (~self.terminations[env, last_slot]).float(), "discount": gamma ** (last + 1).float()}
+
     def state_dict(self) -> dict:
-        """The written steps of every env, copied to the host one env at a time: each env's written
-        slots are contiguous, while all envs' together are not and would need a device copy as
-        large as the buffer's filled part."""
-        filled = min(self.steps_written, self.capacity)
-        state: dict = {"steps_written": self.steps_written}
+        """The written slots, copied to the host one env at a time (all at once would need as large a device copy)."""
+        filled, state = min(self.steps_written, self.capacity), {"steps_written": self.steps_written}
         for key in self.FIELDS:
             ring = getattr(self, key)
             state[key] = torch.empty((self.num_envs, filled, *ring.shape[2:]), dtype=ring.dtype)
@@ -773,67 +260,32 @@ class ReplayBuffer:
         return state
 
     def load_state_dict(self, state: dict) -> None:
-        """Refills from state_dict(), one env at a time (as it was saved); ValueError when its shapes
-        are not this buffer's."""
+        """Refills from state_dict(); ValueError when its shapes are not this buffer's."""
         filled = min(state["steps_written"], self.capacity)
         for key in self.FIELDS:
-            expected = (self.num_envs, filled, *getattr(self, key).shape[2:])
-            if tuple(state[key].shape) != expected:
+            if tuple(state[key].shape) != (expected := (self.num_envs, filled, *getattr(self, key).shape[2:])):
                 raise ValueError(f"its {key} has shape {tuple(state[key].shape)}, this run's {expected}")
         for key in self.FIELDS:
-            ring = getattr(self, key)
             for env in range(self.num_envs):
-                ring[env, :filled].copy_(state[key][env])
+                getattr(self, key)[env, :filled].copy_(state[key][env])
         self.steps_written = state["steps_written"]
-        if filled:
-            # The envs restart on resume: each env's last stored step ends its episode there, as a
-            # truncation (it bootstraps from its stored next observation), so no n-step window runs
-            # on into the next episode.
+        if filled:  # the envs restart: each env's last stored step ends its episode (a truncation: it bootstraps)
             self.dones[:, (self.steps_written - 1) % self.capacity] = True
-
-    def sample(self, batch_size: int, num_steps: int, gamma: float) -> dict[str, torch.Tensor]:
-        oldest = max(0, self.steps_written - self.capacity)
-        num_starts = self.steps_written - oldest - num_steps + 1
-        assert num_starts > 0, "sample() before num_steps iterations were written"
-        env = torch.randint(0, self.num_envs, (batch_size,), device=self.device)
-        start = torch.randint(oldest, oldest + num_starts, (batch_size,), device=self.device)
-        window = (start.unsqueeze(1) + torch.arange(num_steps, device=self.device)) % self.capacity
-        env_rows = env.unsqueeze(1)
-        dones = self.dones[env_rows, window]  # [batch, n]
-        # step k counts while no episode ended at steps 0..k-1 of the window
-        alive = (dones.cumsum(1) - dones.long()) == 0
-        discounts = gamma ** torch.arange(num_steps, device=self.device, dtype=torch.float32)
-        rewards = (self.rewards[env_rows, window] * alive * discounts).sum(1)
-        last = torch.where(dones.any(1), dones.long().argmax(1), num_steps - 1)  # first done, else n-1
-        last_slot = window.gather(1, last.unsqueeze(1)).squeeze(1)
-        first_slot = window[:, 0]
-        return {
-            "obs": self.obs[env, first_slot],
-            "critic_obs": self.critic_obs[env, first_slot],
-            "actions": self.actions[env, first_slot],
-            "rewards": rewards,
-            "next_obs": self.next_obs[env, last_slot],
-            "next_critic_obs": self.next_critic_obs[env, last_slot],
-            "bootstrap": (~self.terminations[env, last_slot]).float(),
-            "discount": gamma ** (last + 1).float(),
-        }
 
 
 class RunningNorm(nn.Module):
-    """Running mean and variance over all observations seen (Chan et al.'s parallel update)."""
+    """Running mean and variance of everything seen (Chan et al.'s parallel update)."""
 
     def __init__(self, size: int, eps: float = 1e-2):
         super().__init__()
         self.eps = eps
-        self.register_buffer("mean", torch.zeros(size))
-        self.register_buffer("var", torch.ones(size))
-        self.register_buffer("count", torch.zeros(()))
+        for name, value in (("mean", torch.zeros(size)), ("var", torch.ones(size)), ("count", torch.zeros(()))):
+            self.register_buffer(name, value)
 
     @torch.no_grad()
     def update(self, x: torch.Tensor) -> None:
         batch_mean, batch_var, n = x.mean(0), x.var(0, unbiased=False), x.shape[0]
-        total = self.count + n
-        delta = batch_mean - self.mean
+        total, delta = self.count + n, batch_mean - self.mean
         self.var.copy_((self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total)
         self.mean.add_(delta * n / total)
         self.count.copy_(total)
@@ -843,14 +295,11 @@ class RunningNorm(nn.Module):
 
 
 class RewardScale(nn.Module):
-    """Reward scale 1 / std of the running discounted return (optional reward normalisation)."""
+    """--reward-normalization: rewards / std of the running discounted return (per env, restarted with the envs)."""
 
     def __init__(self, num_envs: int, gamma: float, eps: float = 1e-8):
         super().__init__()
-        self.gamma, self.eps = gamma, eps
-        self.return_stats = RunningNorm(1)
-        # per-env running sums restart with the envs, so they are not checkpointed (and a resumed
-        # run may use another num_envs)
+        self.gamma, self.eps, self.return_stats = gamma, eps, RunningNorm(1)
         self.register_buffer("discounted_return", torch.zeros(num_envs), persistent=False)
 
     @torch.no_grad()
@@ -863,61 +312,40 @@ class RewardScale(nn.Module):
         return rewards / (self.return_stats.var.sqrt() + self.eps)
 
 
-# ----------------------------------------------------------------------------------------------
-# The agent: networks, temperature, optimisers and the update functions
-# ----------------------------------------------------------------------------------------------
-
+# ===== The agent's updates =====
 
 def temperature_loss(log_alpha: torch.Tensor, log_pi: torch.Tensor, target_entropy: float) -> torch.Tensor:
-    """SAC's temperature loss -log_alpha * (log_pi + target_entropy), averaged over the batch.
-
-    Its gradient on log_alpha is entropy - target_entropy (entropy = -mean log_pi): negative when
-    the policy's entropy is below the target, so gradient descent raises alpha and with it the
-    entropy bonus; positive above the target, lowering alpha. (Differentiating log_alpha rather
-    than alpha keeps the step size independent of alpha's scale.)
-    """
+    """SAC's -log_alpha * (log_pi + target_entropy): its gradient on log_alpha, entropy - target, raises alpha (and
+    the entropy bonus) while the policy's entropy is below the target and lowers it above."""
     return -(log_alpha * (log_pi + target_entropy).detach()).mean()
 
 
 class FastSAC(nn.Module):
-    """Actor, twin distributional critic with targets, temperature, normalisers and optimisers.
-
-    No target actor: as in SAC, the next action of the soft target is sampled from the current
-    actor. log_alpha is a parameter of this module, so it is checkpointed with the networks.
-    """
+    """No target actor: as in SAC, the soft target's next action is sampled from the current actor. log_alpha is a
+    parameter of this module, so it is checkpointed with the networks."""
 
     def __init__(self, args: Args, num_obs: int, num_critic_obs: int, num_actions: int, device):
         super().__init__()
-        self.args = args
-        self.actor = Actor(num_obs, num_actions, args.actor_hidden_dims, args.actor_init_scale,
-                           args.log_std_min, args.log_std_max)
-        critic_shape = (num_critic_obs, num_actions, args.critic_hidden_dims, args.num_atoms, args.v_min, args.v_max)
-        self.critic = DistributionalTwinCritic(*critic_shape)
-        self.target_critic = DistributionalTwinCritic(*critic_shape)
+        self.args, on_cuda = args, torch.device(device).type == "cuda"
+        self.actor = Actor(num_obs, num_actions, args.actor_hidden_dims, args.actor_init_scale, args.log_std_min,
+                           args.log_std_max)
+        critic = (num_critic_obs, num_actions, args.critic_hidden_dims, args.num_atoms, args.v_min, args.v_max)
+        self.critic, self.target_critic = DistributionalTwinCritic(*critic), DistributionalTwinCritic(*critic)
         self.target_critic.load_state_dict(self.critic.state_dict())
         self.target_critic.requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.tensor(math.log(args.init_alpha)), requires_grad=args.autotune)
         self.target_entropy = -args.target_entropy_scale * num_actions
-        self.obs_norm = RunningNorm(num_obs)
-        self.critic_obs_norm = RunningNorm(num_critic_obs)
+        self.obs_norm, self.critic_obs_norm = RunningNorm(num_obs), RunningNorm(num_critic_obs)
         self.reward_scale = RewardScale(args.num_envs, args.gamma)
         self.to(device)
-        on_cuda = torch.device(device).type == "cuda"
-        # lr as a tensor so a schedule can change it without recompiling or re-capturing graphs;
-        # capturable/fused AdamW keeps the step on the GPU (CUDA-graph safe).
-        optim = dict(weight_decay=args.weight_decay, capturable=on_cuda, fused=on_cuda)
-        self.critic_optimizer = torch.optim.AdamW(
-            self.critic.parameters(), lr=torch.tensor(args.critic_lr, device=device), **optim
-        )
-        self.actor_optimizer = torch.optim.AdamW(
-            self.actor.parameters(), lr=torch.tensor(args.actor_lr, device=device), **optim
-        )
-        # Plain Adam for the temperature: weight decay would pull log_alpha towards 0 (alpha 1).
-        # Fused like them: the foreach Adam's step counter is a mutated input, and inductor then
-        # runs the compiled actor update without CUDA graphs (NOTES.md, twentieth session).
-        self.alpha_optimizer = torch.optim.Adam(
-            [self.log_alpha], lr=torch.tensor(args.alpha_lr, device=device), capturable=on_cuda, fused=on_cuda
-        )
+        # lr as a device tensor: the schedule changes it without recompiling; capturable fused AdamW steps on the GPU
+        opt = lambda module, lr: torch.optim.AdamW(module.parameters(), lr=torch.tensor(lr, device=device),
+                                                   weight_decay=args.weight_decay, capturable=on_cuda, fused=on_cuda)
+        self.critic_optimizer, self.actor_optimizer = opt(self.critic, args.critic_lr), opt(self.actor, args.actor_lr)
+        # plain Adam for the temperature (weight decay would pull alpha towards 1), fused: the foreach one's step
+        # counter is a mutated input, and inductor then runs the compiled actor update without CUDA graphs
+        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=torch.tensor(args.alpha_lr, device=device),
+                                                capturable=on_cuda, fused=on_cuda)
         self.autocast = dict(device_type=torch.device(device).type, dtype=torch.bfloat16, enabled=False)
 
     def normalize(self, obs: torch.Tensor, critic_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -927,13 +355,13 @@ class FastSAC(nn.Module):
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor) -> torch.Tensor:
-        """Deterministic action tanh(mean) for normalised observations (evaluation)."""
+        """The deterministic action tanh(mean) for normalised observations (evaluation)."""
         with torch.autocast(**self.autocast):
             return self.actor.deterministic(obs).float()
 
     @torch.no_grad()
     def explore(self, obs: torch.Tensor) -> torch.Tensor:
-        """Sampled action for normalised observations (data collection)."""
+        """A sampled action for normalised observations (data collection)."""
         with torch.autocast(**self.autocast):
             return self.actor.sample(obs)[0].float()
 
@@ -945,201 +373,657 @@ class FastSAC(nn.Module):
         with torch.no_grad(), torch.autocast(**self.autocast):
             next_actions, next_log_pi = self.actor.sample(next_obs)
             next_probs = torch.softmax(self.target_critic(next_critic_obs, next_actions).float(), dim=-1)
-            if args.use_cdq:
-                # per sample, the distribution of the target critic with the lowest expected value
-                # (of any number of critics: update_actor's min is over all of them too); the entropy
-                # term is the same for every critic, so it does not change which is lowest
-                next_values = (next_probs * self.target_critic.support).sum(-1)  # [critics, batch]
-                lowest = next_values.argmin(0)  # [batch]
+            if args.use_cdq:  # per sample, the target critic of lowest mean (the entropy term is every critic's)
+                lowest = (next_probs * self.target_critic.support).sum(-1).argmin(0)  # of all critics, [batch]
                 next_probs = next_probs[lowest, torch.arange(lowest.shape[0], device=lowest.device)]
-            # Without CDQ each critic learns from its own target critic's distribution, as the FastTD3
-            # report's code does for TD3 (its no-CDQ tasks, LeapCube*, were tuned that way):
-            # next_probs stays [2, batch, atoms], and the loss below pairs target i with critic i.
-            # Soft target: the distribution of r + discount * bootstrap * (Z' - alpha * log_pi(a'|s')).
-            # -alpha * log_pi is one number per sample, so it shifts every atom z of Z' alike:
-            # r + d*b*(z - alpha*log_pi) = (r - d*b*alpha*log_pi) + d*b*z. Folding the shift into the
-            # reward argument lets the unchanged C51 projection place (and clamp) the shifted atoms.
-            # A terminated transition (bootstrap 0) gets no entropy term, as in SAC.
-            discounted = batch["discount"] * batch["bootstrap"]
-            soft_rewards = rewards - discounted * self.log_alpha.exp() * next_log_pi
-            target = project_distribution(
-                next_probs, soft_rewards, batch["bootstrap"], batch["discount"], self.critic.support
-            )
+            # without CDQ each critic learns its own target critic's distribution, as in the report's code.
+            # -alpha * log_pi is one number per sample, so it shifts every atom alike: r + d*b*(z - alpha*log_pi) =
+            # (r - d*b*alpha*log_pi) + d*b*z, and the C51 projection places (and clamps) the shifted atoms. A
+            # terminated transition (bootstrap 0) gets no entropy term, as in SAC.
+            soft_rewards = rewards - batch["discount"] * batch["bootstrap"] * self.log_alpha.exp() * next_log_pi
+            target = project_distribution(next_probs, soft_rewards, batch["bootstrap"], batch["discount"],
+                                          self.critic.support)
         with torch.autocast(**self.autocast):
-            logits = self.critic(critic_obs, batch["actions"])
-        log_probs = torch.log_softmax(logits.float(), dim=-1)
-        # cross-entropy to the projected target, averaged over the batch, summed over both critics
+            log_probs = torch.log_softmax(self.critic(critic_obs, batch["actions"]).float(), dim=-1)
+        # cross-entropy to the projected target: the batch's mean, summed over the critics
         critic_loss = -(target * log_probs).sum(-1).mean(-1).sum()
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        grad_norm = self._clip(self.critic)
-        self.critic_optimizer.step()
+        grad_norm = self.step(self.critic_optimizer, self.critic, critic_loss)
         q_values = (log_probs.detach().exp() * self.critic.support).sum(-1)
         return {"critic_loss": critic_loss.detach(), "q_mean": q_values.mean(), "critic_grad_norm": grad_norm}
 
     def update_actor(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """One actor step on alpha * log_pi - Q, then (with autotune) one temperature step."""
         obs, critic_obs = self.normalize(batch["obs"], batch["critic_obs"])
-        # The critic is a constant here: calling it with detached parameters keeps the actor loss
-        # from computing (and then discarding) gradients of the critic's weights.
+        # the critic as a constant: its detached parameters spare computing (and discarding) their gradients
         frozen_critic = {name: p.detach() for name, p in self.critic.named_parameters()}
-        alpha = self.log_alpha.detach().exp()
         with torch.autocast(**self.autocast):
             actions, log_pi = self.actor.sample(obs)
             logits = torch.func.functional_call(self.critic, frozen_critic, (critic_obs, actions))
         values = self.critic.expected_value(logits)
         q_value = values.min(0).values if self.args.use_cdq else values.mean(0)
-        actor_loss = (alpha * log_pi - q_value).mean()
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        grad_norm = self._clip(self.actor)
-        self.actor_optimizer.step()
+        actor_loss = (self.log_alpha.detach().exp() * log_pi - q_value).mean()
+        grad_norm = self.step(self.actor_optimizer, self.actor, actor_loss)
         metrics = {"actor_loss": actor_loss.detach(), "actor_grad_norm": grad_norm, "entropy": -log_pi.detach().mean()}
-        if self.args.autotune:
-            # the log-probs of the actions just sampled (before the actor step): no second forward pass
+        if self.args.autotune:  # on the log-probs of the actions just sampled: no second forward pass
             alpha_loss = temperature_loss(self.log_alpha, log_pi, self.target_entropy)
             self.alpha_optimizer.zero_grad(set_to_none=True)
             alpha_loss.backward()
             self.alpha_optimizer.step()
             metrics["alpha_loss"] = alpha_loss.detach()
-        metrics["alpha"] = self.log_alpha.detach().exp()
-        return metrics
+        return {**metrics, "alpha": self.log_alpha.detach().exp()}
 
-    def _clip(self, module: nn.Module) -> torch.Tensor:
+    def step(self, optimizer: torch.optim.Optimizer, module: nn.Module, loss: torch.Tensor) -> torch.Tensor:
+        """One optimiser step on ``loss``; returns the gradient norm before clipping (--max-grad-norm)."""
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
         max_norm = self.args.max_grad_norm if self.args.max_grad_norm > 0 else float("inf")
-        return nn.utils.clip_grad_norm_(module.parameters(), max_norm).detach()
+        grad_norm = nn.utils.clip_grad_norm_(module.parameters(), max_norm).detach()
+        optimizer.step()
+        return grad_norm
 
     @torch.no_grad()
     def soft_update(self) -> None:
-        # target <- target + tau * (online - target), one fused kernel per parameter group
-        targets, online = list(self.target_critic.parameters()), list(self.critic.parameters())
-        torch._foreach_lerp_(targets, online, self.args.tau)
+        """target <- target + tau (online - target), one fused kernel for all the critics' parameters."""
+        torch._foreach_lerp_(list(self.target_critic.parameters()), list(self.critic.parameters()), self.args.tau)
 
     def set_learning_rates(self, progress: float) -> None:
         """Cosine decay from *_lr at progress 0 to *_lr_end at progress 1 (the temperature's stays)."""
         weight = 0.5 * (1.0 + math.cos(math.pi * min(max(progress, 0.0), 1.0)))
-        for optimizer, start, end in (
-            (self.critic_optimizer, self.args.critic_lr, self.args.critic_lr_end),
-            (self.actor_optimizer, self.args.actor_lr, self.args.actor_lr_end),
-        ):
-            for group in optimizer.param_groups:
-                group["lr"].fill_(end + (start - end) * weight)
+        for optimizer, start, end in ((self.critic_optimizer, self.args.critic_lr, self.args.critic_lr_end),
+                                      (self.actor_optimizer, self.args.actor_lr, self.args.actor_lr_end)):
+            optimizer.param_groups[0]["lr"].fill_(end + (start - end) * weight)
 
     def full_state(self) -> dict:
-        return {
-            "modules": self.state_dict(),
-            "critic_optimizer": self.critic_optimizer.state_dict(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "alpha_optimizer": self.alpha_optimizer.state_dict(),
-        }
+        return {"modules": self.state_dict(), "critic_optimizer": self.critic_optimizer.state_dict(),
+                "actor_optimizer": self.actor_optimizer.state_dict(),
+                "alpha_optimizer": self.alpha_optimizer.state_dict()}
 
     def load_full_state(self, state: dict) -> None:
         self.load_state_dict(state["modules"])
-        for name in ("critic_optimizer", "actor_optimizer", "alpha_optimizer"):
-            optimizer = getattr(self, name)
-            device = optimizer.param_groups[0]["lr"].device
-            # capturable/fused are this run's device's (a checkpoint moved between CPU and GPU carries the
-            # other's), and load_state_dict puts Adam's step counters where the loaded flags say
-            own_flags = {key: optimizer.param_groups[0][key] for key in ("capturable", "fused")}
-            saved = state[name]
-            optimizer.load_state_dict({**saved, "param_groups": [{**group, **own_flags}
-                                                                 for group in saved["param_groups"]]})
-            # load_state_dict keeps the saved lr tensor (on the CPU); the update reads it on the device.
-            # The actor's and critic's lr is the schedule's (rewritten every iteration); the temperature's
-            # lr and the weight decay are this run's, so that flags given with --resume take effect (the
-            # state brings Adam's moments).
-            for group in optimizer.param_groups:
-                if name == "alpha_optimizer":
-                    group["lr"] = torch.tensor(self.args.alpha_lr, device=device)
-                else:
-                    group["lr"] = torch.as_tensor(group["lr"], device=device).clone()
-                    group["weight_decay"] = self.args.weight_decay
+        for name in ("critic_optimizer", "actor_optimizer"):  # this run's --weight-decay; the lr is the schedule's
+            load_optimizer(getattr(self, name), state[name], weight_decay=self.args.weight_decay)
+        load_optimizer(self.alpha_optimizer, state["alpha_optimizer"], lr=self.args.alpha_lr)  # this run's --alpha-lr
 
 
-# Update metrics, each a column of metrics.csv from the first row on (NaN until it exists), so
-# that the columns keep one order (a key an update returns beside these gets a column when first
-# logged).
-UPDATE_METRICS = ("critic_loss", "q_mean", "critic_grad_norm", "actor_loss", "actor_grad_norm", "entropy",
-                  "alpha", "alpha_loss")
+# ===== Training =====
+
+def train(args: Args, checkpoint: dict | None = None) -> dict:
+    """Trains (from ``checkpoint`` where given) and returns the last metrics row."""
+    device, envs, eval_envs = setup(args)
+    agent = FastSAC(args, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
+    buffer = ReplayBuffer(args.num_envs, args.buffer_size, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
+    update_critic, update_actor, policy = speed_switches(args, device, agent, agent.update_critic, agent.update_actor,
+                                                         agent.explore)
+    run = Run(args, checkpoint, agent, envs, eval_envs, buffer)
+    # NaN until the first update, so that every metric has a column from the first row on
+    metrics = dict.fromkeys(("critic_loss", "q_mean", "critic_grad_norm", "actor_loss", "actor_grad_norm", "entropy",
+                             "alpha", "alpha_loss"), torch.full((), float("nan"), device=device))
+    # --overlap: as in FastTD3, the updates go on a stream of their own, queued before the env step (see below)
+    stream = torch.cuda.Stream(device) if args.overlap and device.type == "cuda" else None
+
+    def run_updates() -> None:
+        """num_updates critic updates, every policy_frequency-th with an actor update; none waits for the device."""
+        if stream is not None:
+            stream.wait_stream(torch.cuda.current_stream(device))
+        with torch.cuda.stream(stream) if stream is not None else contextlib.nullcontext():
+            agent.set_learning_rates(run.progress)
+            for _ in range(args.num_updates):
+                batch = buffer.sample(args.batch_size, args.num_steps, args.gamma)
+                if device.type == "cuda":
+                    torch.compiler.cudagraph_mark_step_begin()
+                metrics.update({k: v.clone() for k, v in update_critic(batch).items()})  # graph outputs get reused
+                run.counters["updates"] += 1
+                if run.counters["updates"] % args.policy_frequency == 0:
+                    metrics.update({k: v.clone() for k, v in update_actor(batch).items()})
+                agent.soft_update()
+
+    # a restored replay buffer counts towards learning_starts
+    first_update = run.counters["iteration"] + max(0, max(args.learning_starts, args.num_steps) - buffer.steps_written)
+    obs, critic_obs = envs.reset()  # before the stop signals are caught: Ctrl-C in a first compile stops at once
+    with run:
+        while run.going():
+            with torch.no_grad():
+                if args.obs_normalization:
+                    agent.obs_norm.update(obs)
+                    agent.critic_obs_norm.update(critic_obs)
+                actions = policy(agent.normalize(obs, critic_obs)[0])
+            updating = run.counters["iteration"] >= first_update
+            # --overlap: the card runs the updates while the simulator steps, on a stream of their own so that the
+            # env step, which waits for the default stream's actions, does not wait for them too. Safe: that stream
+            # first waits for all the default one did (the last insert, this policy call), the env step reads only
+            # the actions, and the default stream waits for the updates before the next insert.
+            if updating and args.overlap:  # from the buffer as it was before this step
+                run_updates()
+            next_obs, rewards, dones, infos = envs.step(actions)
+            if stream is not None:
+                torch.cuda.current_stream(device).wait_stream(stream)
+            buffer.extend(obs, critic_obs, actions, rewards, dones, infos["time_outs"], infos["final_obs"],
+                          infos["final_critic_obs"])
+            if args.reward_normalization:
+                agent.reward_scale.update(rewards, dones)
+            run.track(dones, infos)
+            obs, critic_obs = next_obs, infos["critic_obs"]
+            if updating and not args.overlap:  # from the buffer with this step in it
+                run_updates()
+            run.iteration_done(lambda: {**{k: v.item() for k, v in metrics.items()},
+                                        "critic_lr": agent.critic_optimizer.param_groups[0]["lr"].item(),
+                                        "actor_lr": agent.actor_optimizer.param_groups[0]["lr"].item()})
+    return run.row
 
 
-# ----------------------------------------------------------------------------------------------
-# Run directory: metrics (CSV + TensorBoard + optional wandb), checkpoints, videos
-# ----------------------------------------------------------------------------------------------
+# ===== What the appendix reads from this script =====
+
+OTHER_SCRIPTS_PLAIN_KEYS: set[str] = set()  # the plain keys of hparams.yaml that only other scripts read
+# What the networks' shapes and inputs depend on (the critics learnt returns on the reward_normalization scale, the
+# log-std head maps onto [log_std_min, log_std_max]), actor_init_scale, which only a new run's first weights use,
+# and num_envs, which turns the iteration counter into env steps.
+FIXED_ON_RESUME = ("env", "num_envs", "actor_hidden_dims", "critic_hidden_dims", "num_atoms", "v_min", "v_max",
+                   "obs_normalization", "reward_normalization", "actor_init_scale", "log_std_min", "log_std_max")
 
 
-def _is_number(text: str) -> bool:
+def steps_per_iteration(args: Args) -> int:
+    return args.num_envs
+
+
+def checks(args: Args, saved: dict | None) -> list[tuple[bool, str]]:
+    """This script's impossible values, each with its fix (``saved``: a resumed run's config)."""
+    return [
+        # the checkpoint's log_alpha is what a resumed run goes on from: a new --init-alpha would be ignored
+        (saved is None or args.init_alpha == saved["init_alpha"],
+         f"--init-alpha only sets a new run's starting temperature; a resumed run goes on from the checkpoint's "
+         f"alpha (it started at {saved and saved['init_alpha']}): drop the flag, or start a new run"),
+        (args.total_steps >= args.num_envs, "--total-steps must cover at least one iteration (>= num_envs)"),
+        (args.buffer_size > 0, f"--buffer-size must be positive, got {args.buffer_size}"),
+        (args.batch_size > 0, f"--batch-size must be positive, got {args.batch_size}"),
+        (args.batch_size <= args.buffer_size * args.num_envs,
+         f"--batch-size {args.batch_size} is larger than the replay buffer holds (buffer_size x num_envs = "
+         f"{args.buffer_size * args.num_envs}); lower it or raise --buffer-size"),
+        (args.v_min < args.v_max, f"--v-min ({args.v_min}) must be below --v-max ({args.v_max})"),
+        (args.num_atoms >= 2, f"--num-atoms must be at least 2, got {args.num_atoms}"),
+        (args.num_steps >= 1, f"--num-steps must be at least 1, got {args.num_steps}"),
+        (args.learning_starts >= 0, f"--learning-starts must be >= 0, got {args.learning_starts}"),
+        (args.num_steps <= args.buffer_size, "--num-steps must not exceed --buffer-size"),
+        (args.num_updates >= 1, f"--num-updates must be at least 1, got {args.num_updates}"),
+        (args.policy_frequency >= 1, f"--policy-frequency must be at least 1, got {args.policy_frequency}"),
+        (0.0 < args.gamma <= 1.0, f"--gamma must be in (0, 1], got {args.gamma}"),
+        (0.0 < args.tau <= 1.0, f"--tau must be in (0, 1], got {args.tau}"),
+        (args.log_std_min < args.log_std_max,
+         f"--log-std-min ({args.log_std_min}) must be below --log-std-max ({args.log_std_max})"),
+        (args.init_alpha > 0.0, f"--init-alpha must be positive (alpha = exp(log_alpha)), got {args.init_alpha}"),
+        (min(args.critic_lr, args.actor_lr, args.critic_lr_end, args.actor_lr_end, args.alpha_lr) >= 0,
+         "learning rates must be >= 0"),
+        (len(args.actor_hidden_dims) > 0 and len(args.critic_hidden_dims) > 0, "hidden dims must not be empty"),
+        (min(args.actor_hidden_dims + args.critic_hidden_dims, default=1) > 0, "hidden dims must be positive"),
+        (args.weight_decay >= 0, f"--weight-decay must be >= 0, got {args.weight_decay}"),
+        (args.max_grad_norm >= 0, f"--max-grad-norm must be >= 0 (0: no clipping), got {args.max_grad_norm}"),
+        (args.actor_init_scale >= 0, f"--actor-init-scale must be >= 0, got {args.actor_init_scale}"),
+    ]
+
+
+# ===== Appendix: run plumbing, the same text in every algorithm script (tests/test_appendix.py) =====
+# Config layers from hparams.yaml, checks, checkpoints and replay buffers, the metrics logger, stop signals,
+# evaluation and main(). It reads what its script defines above it: ALGORITHM, Args, OTHER_SCRIPTS_PLAIN_KEYS,
+# FIXED_ON_RESUME, steps_per_iteration() and checks().
+
+SCRIPT = os.path.basename(__file__)
+TAG = SCRIPT.removesuffix(".py")  # the "algorithm" tag of this script's checkpoints names the script
+HPARAMS_PATH = Path(__file__).resolve().parent / "hparams.yaml"
+# a script that keeps --num-envs on resume counts its progress in iterations, one that may change it in env steps
+PROGRESS = "iteration" if "num_envs" in FIXED_ON_RESUME else "env_steps"
+NAN = float("nan")
+
+
+class ConfigError(ValueError):
+    """Bad hyperparameters or checkpoint; the message names the problem and the fix."""
+
+
+class NothingToTrain(ConfigError):
+    """A finished run resumed without more steps or time; ``flag`` is the one to raise (for scripts/reproduce.py)."""
+
+    def __init__(self, message: str, flag: str):
+        super().__init__(message)
+        self.flag = flag
+
+
+def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
+    """hparams.yaml's defaults -> suites.<suite> -> tasks.<env_name>; in each, the plain keys, then this script's
+    section (the mapping under ALGORITHM)."""
+    path = path or HPARAMS_PATH
     try:
-        float(text)
-    except ValueError:
-        return False
-    return True
+        spec = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise ConfigError(f"{path.name} is not valid YAML ({' '.join(str(error).split())}); fix it "
+                          f"(`git diff {path.name}` shows what changed)") from None
+
+    def mapping(value, where: str) -> dict:
+        if value is not None and not isinstance(value, dict):
+            raise ConfigError(f"{path.name}: {where} must map keys to values, not be a {type(value).__name__}; "
+                              "check its indentation")
+        return value or {}
+
+    spec, fields, config = mapping(spec, "the file"), {field.name for field in dataclasses.fields(Args)}, {}
+    suites, tasks = mapping(spec.get("suites"), "suites"), mapping(spec.get("tasks"), "tasks")
+    for where, layer in [("defaults", spec.get("defaults")), (f"suites.{suite}", suites.get(suite)),
+                         (f"tasks.{env_name}", tasks.get(env_name))]:
+        layer = mapping(layer, where)
+        # a plain key is every script's (but OTHER_SCRIPTS_PLAIN_KEYS): one this script does not read is a typo
+        plain = {key: value for key, value in layer.items() if key != ALGORITHM and not isinstance(value, dict)}
+        if unknown := sorted(set(plain) - fields - OTHER_SCRIPTS_PLAIN_KEYS):
+            raise ConfigError(f"{path.name}: {where} has keys {unknown} that {SCRIPT} does not read; fix their "
+                              "spelling, or move a key of one script into that script's section")
+        section = mapping(layer.get(ALGORITHM), f"{where}.{ALGORITHM}")
+        if unknown := sorted(set(section) - fields):
+            raise ConfigError(f"{path.name}: {where}.{ALGORITHM} has unknown keys {unknown}; remove them")
+        config.update({key: value for key, value in plain.items() if key in fields}, **section)
+    return config
+
+
+def type_ok(value, hint) -> bool:
+    origin, params = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(type_ok(value, param) for param in params)
+    if origin is Literal:
+        return value in params
+    if origin is tuple:
+        return isinstance(value, (list, tuple)) and all(type_ok(item, params[0]) for item in value)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return isinstance(value, hint) and not (hint is int and isinstance(value, bool))
+
+
+def check_types(config: dict, source: str) -> dict:
+    """``config`` with its lists as tuples; ConfigError for a key that is unknown, missing or of the wrong type."""
+    hints = typing.get_type_hints(Args)
+    for key, value in config.items():
+        if key not in hints:
+            raise ConfigError(f"{source}: unknown key {key!r}; remove it")
+        if not type_ok(value, hints[key]):
+            # PyYAML reads YAML 1.1, where a float with an exponent needs a dot and a signed exponent
+            as_text = isinstance(value, str) and re.fullmatch(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+", value)
+            fix = "; YAML reads 3e-4 or 1.0e3 as text: write 3.0e-4 or 1.0e+3" if as_text else ""
+            raise ConfigError(f"{source}: {key} must be {hints[key]}, got {value!r}{fix}")
+        if typing.get_origin(hints[key]) is tuple:
+            config[key] = tuple(value)
+    fields = dataclasses.fields(Args)
+    if missing := [f.name for f in fields if f.name not in config and f.default is dataclasses.MISSING]:
+        raise ConfigError(f"{source}: no value for {missing}; add them to hparams.yaml")
+    return config
+
+
+def validate(args: Args, saved: dict | None) -> None:
+    """Stops an impossible value, with its fix, before anything is written (``saved``: a resumed run's config)."""
+    for field in dataclasses.fields(args):  # NaN passes every comparison that it is not the first operand of
+        value = getattr(args, field.name)
+        if isinstance(value, float) and not math.isfinite(value) and not (
+                value == math.inf and field.name in ("max_wall_time_s", "max_grad_norm")):  # inf: no limit
+            raise ConfigError(f"--{field.name.replace('_', '-')} must be a finite number, got {value}")
+    for ok, message in [
+        (0 <= args.seed < 2**32, f"--seed must be in [0, 2**32), got {args.seed}"),
+        (args.num_envs > 0, f"--num-envs must be positive, got {args.num_envs}"),
+        (args.num_eval_envs > 0, f"--num-eval-envs must be positive, got {args.num_eval_envs}"),
+        (args.max_wall_time_s >= 0, f"--max-wall-time-s must be >= 0 (0: no limit), got {args.max_wall_time_s}"),
+        *checks(args, saved),
+        (min(args.log_interval, args.eval_interval, args.save_interval, args.render_interval) >= 0,
+         "intervals must be >= 0"),
+        (not (args.render_interval and args.eval_interval) or args.render_interval % args.eval_interval == 0,
+         f"--render-interval {args.render_interval} must be a multiple of --eval-interval {args.eval_interval}: "
+         "videos are recorded at evaluations"),
+        (args.device != "cuda" or torch.cuda.is_available(),
+         "--device cuda was asked for but torch sees no CUDA device; use --device cpu"),
+        (not args.wandb_project or importlib.util.find_spec("wandb") is not None,
+         "--wandb-project needs wandb, which is not installed: pip install -e '.[wandb]'"),
+    ]:
+        if not ok:
+            raise ConfigError(message)
+    check_env_options(args.env, num_envs=args.num_envs, **env_options_of(args))
+    # A resume continues in its checkpoint's run directory (<run>/checkpoints/<file>.pt beside <run>/config.yaml,
+    # which every run writes as it starts) unless --out names another; no run writes into another run's.
+    in_checkpoints = bool(args.resume) and Path(os.path.abspath(args.resume)).parent.name == "checkpoints"
+    in_run_dir = in_checkpoints and (run_dir_of(args.resume) / "config.yaml").is_file()
+    if args.resume and not in_run_dir and not args.out:
+        where = ("is in a checkpoints/ folder without a config.yaml beside it (every run writes one as it starts)"
+                 if in_checkpoints else "is not in a run directory's checkpoints/ folder (beside its config.yaml)")
+        raise ConfigError(f"{args.resume} {where}, so there is no run to continue; pass --out DIR for the resumed run")
+    if args.out:
+        out = Path(args.out)
+        nearest = next(path for path in (out.absolute(), *out.absolute().parents) if path.exists())
+        if not (nearest.is_dir() and os.access(nearest, os.W_OK | os.X_OK)):
+            raise ConfigError(f"--out {args.out} cannot be created: {nearest} is not a writable directory; "
+                              "pass another --out")
+        own = bool(args.resume) and out.resolve() == run_dir_of(args.resume)
+        if not (own and in_run_dir) and ((out / "metrics.csv").exists() or any((out / "checkpoints").glob("*.pt"))):
+            if own and in_checkpoints:  # continuing it is what was asked
+                raise ConfigError(f"--out {args.out} holds {args.resume}'s run but no config.yaml, so it cannot be "
+                                  f"told from another run's folder; put back {out / 'config.yaml'} (the resumed run "
+                                  "rewrites it) to continue there, or pass a new --out")
+            writer = checkpoint_writer(out)
+            command = "" if writer in (None, SCRIPT) else f"python {writer} "
+            raise ConfigError(f"--out {args.out} already holds a run; continue it with {command}--resume "
+                              f"{out / 'checkpoints'}/<checkpoint>.pt, or pass a new --out")
+
+
+def run_dir_of(checkpoint_path: str | Path) -> Path:
+    """<run> of <run>/checkpoints/<file>.pt, read from the path as given: a linked checkpoints/ folder (or file)
+    belongs to the run that links it."""
+    return Path(os.path.abspath(checkpoint_path)).parent.parent.resolve()
+
+
+def checkpoint_writer(run_dir: Path) -> str | None:
+    """The script that wrote run_dir's checkpoints, from their tag (None: none is readable)."""
+    for path in sorted((run_dir / "checkpoints").glob("*.pt")):
+        with contextlib.suppress(Exception):  # a checkpoint being written, or no checkpoint at all
+            return torch.load(path, map_location="cpu", weights_only=False, mmap=True)["algorithm"] + ".py"
+    return None
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """The checkpoint, with its replay buffer (mapped, not read) under "replay_buffer" where one lies beside it."""
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as error:  # unreadable, truncated or not a torch file
+        raise ConfigError(f"cannot read checkpoint {path}: {error}; pass a file written by {SCRIPT}") from None
+    tag = checkpoint.get("algorithm") if isinstance(checkpoint, dict) else None
+    if tag != TAG and isinstance(tag, str):
+        raise ConfigError(f"{path} was written by {tag}.py, not {SCRIPT}; resume it with python {tag}.py --resume "
+                          f"{path}")
+    if tag != TAG:
+        raise ConfigError(f"{path} is not a {SCRIPT} checkpoint; pass a file from <run>/checkpoints/")
+    # a file with the tag but not this layout (made or edited by hand) would fail after the envs have started
+    broken = [key for key in ("config", "agent", "counters", "rng") if not isinstance(checkpoint.get(key), dict)]
+    if not broken and not isinstance(checkpoint["counters"].get(PROGRESS), int):
+        broken = [f"counters.{PROGRESS}"]
+    if broken:
+        raise ConfigError(f"{path} is not a complete {SCRIPT} checkpoint (no {', '.join(broken)}); "
+                          "pass a file from <run>/checkpoints/")
+    if (buffer_path := Path(path).with_suffix(".buffer")).exists():
+        try:
+            replay = torch.load(buffer_path, map_location="cpu", weights_only=True, mmap=True)
+        except Exception as error:
+            raise ConfigError(f"cannot read replay buffer {buffer_path}: {error}; "
+                              "delete it to resume with an empty buffer") from None
+        if not (isinstance(replay, dict) and replay.get("algorithm") == TAG):
+            raise ConfigError(f"{buffer_path} is not a {SCRIPT} replay buffer; delete it to resume with an empty "
+                              "buffer")
+        checkpoint["replay_buffer"] = replay
+    return checkpoint
+
+
+def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
+    """hparams.yaml's layers for --env (for --resume, the checkpoint's config over them), then the command line.
+    Returns the arguments and the loaded checkpoint (None for a new run)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--env")
+    pre.add_argument("--resume")
+    known, _ = pre.parse_known_args(argv)
+    checkpoint = None
+    if known.resume:
+        checkpoint = load_checkpoint(known.resume)
+        saved = checkpoint["config"]  # fields newer than the checkpoint take hparams.yaml's values for its env
+        # the run continues beside its checkpoint, wherever the run directory was moved since it saved its --out
+        base = check_types({**load_layers(*resolve_env(saved.get("env", ""))), **saved, "resume": known.resume,
+                            "out": None}, f"checkpoint {known.resume}")
+    elif known.env or "-h" in argv or "--help" in argv:
+        env, suite = resolve_env(known.env) if known.env else ("<required>", "")
+        base = check_types({**load_layers(env, suite), "env": env}, HPARAMS_PATH.name)
+    else:
+        raise ConfigError("pass --env NAME (for example --env T1JoystickRough) or --resume CHECKPOINT")
+    args = tyro.cli(Args, args=argv, default=Args(**base), prog=SCRIPT, description=__doc__)
+    if known.env:
+        args.env = resolve_env(args.env)[0]
+    for key in FIXED_ON_RESUME if checkpoint is not None else ():
+        if getattr(args, key) != (value := base[key]):
+            flag = f"--{key.replace('_', '-')}"  # the checkpoint's value as it would be typed
+            if isinstance(value, bool):
+                typed = flag if value else f"--no-{flag[2:]}"
+            else:
+                typed = f"{flag} {' '.join(map(str, value)) if isinstance(value, tuple) else value}"
+            raise ConfigError(f"{flag} cannot change on resume (the checkpoint has {typed}); start a new run instead")
+    validate(args, base if checkpoint is not None else None)
+    # final.pt's run is done and its final evaluation logged (a step_*.pt with the training done owes that evaluation)
+    if checkpoint is not None and Path(args.resume).name == "final.pt":
+        counters, per = checkpoint["counters"], steps_per_iteration(args)
+        iteration = counters["iteration"]
+        steps = iteration * per if PROGRESS == "iteration" else counters["env_steps"]
+        at = f"iteration {iteration} ({steps} env steps)" if PROGRESS == "iteration" else f"{steps} env steps"
+        if args.total_steps - steps < per:
+            raise NothingToTrain(f"nothing to train: {args.resume} is at {at} and --total-steps is {args.total_steps}; "
+                                 f"pass a --total-steps of at least {steps + per} (one more iteration) to continue",
+                                 "--total-steps")
+        if args.max_wall_time_s and counters.get("wall_time_s", 0.0) >= args.max_wall_time_s:
+            raise NothingToTrain(f"nothing to train: {args.resume} has trained for {counters['wall_time_s']:.4g} s and "
+                                 f"--max-wall-time-s is {args.max_wall_time_s:g}; pass a larger --max-wall-time-s "
+                                 "(or 0: no limit) to continue", "--max-wall-time-s")
+    return args, checkpoint
+
+
+def setup(args: Args) -> tuple:
+    """Seeds every generator, picks the device and builds the training envs and, apart (evaluating on the training
+    envs would cut their episodes), the evaluation envs. Returns (device, envs, eval_envs)."""
+    device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    options = env_options_of(args)
+    envs = make_env(args.env, args.num_envs, args.seed, device, **options)
+    # --num-workers need not divide --num-eval-envs: the eval envs take the auto rule, capped by it
+    workers = None if args.num_workers is None else auto_num_workers(args.num_eval_envs, args.num_workers)
+    eval_envs = make_env(args.env, args.num_eval_envs, args.seed + 10_000, device, render=args.render_interval > 0,
+                         **{**options, "num_workers": workers})
+    return device, envs, eval_envs
+
+
+def speed_switches(args: Args, device: torch.device, agent, *functions) -> tuple:
+    """--amp's bf16 autocast (the agent's functions enter agent.autocast) and --compile's torch.compile of functions."""
+    on_cuda = device.type == "cuda"
+    agent.autocast["enabled"] = args.amp == "on" or (args.amp == "auto" and on_cuda)
+    if not (args.compile == "on" or (args.compile == "auto" and on_cuda)):
+        return functions
+    # compiled graphs are kept beside JAX's for a machine's later runs (a TORCHINDUCTOR_CACHE_DIR set wins)
+    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", user_cache_dir("inductor"))
+    return tuple(torch.compile(function, mode=args.compile_mode if on_cuda else None) for function in functions)
+
+
+class Run:
+    """train()'s loop plumbing: it restores a checkpoint (agent, generators, replay buffer), then owns the run
+    directory, the clock, evaluations, metrics rows and checkpoints. Within ``with run:`` SIGTERM (preemption,
+    `timeout`) and Ctrl-C end the iteration in flight, and the run then writes a checkpoint to resume from."""
+
+    def __init__(self, args: Args, checkpoint: dict | None, agent, envs, eval_envs, buffer=None, generators=None):
+        self.args, self.agent, self.envs, self.eval_envs, self.buffer = args, agent, envs, eval_envs, buffer
+        self.generators, self.device, self.per_iteration = generators or {}, envs.device, steps_per_iteration(args)
+        self.counters = {"iteration": 0, "env_steps": 0, "updates": 0, "wall_time_s": 0.0}
+        if checkpoint is not None:
+            try:  # shapes and contents meet the agent only here (load_checkpoint checked the layout)
+                agent.load_full_state(checkpoint["agent"])
+                restore_rng(checkpoint["rng"], self.device, self.generators)
+            except torch.OutOfMemoryError:  # a RuntimeError too, but not a checkpoint that does not fit
+                raise
+            except (KeyError, RuntimeError, TypeError, ValueError) as error:
+                raise ConfigError(f"checkpoint {args.resume} does not load into {args.env}'s agent "
+                                  f"({' '.join(str(error).split())}); resume a checkpoint {SCRIPT} wrote for "
+                                  "this env, or start a new run") from None
+            self.counters.update(checkpoint["counters"])
+            if buffer is not None and "replay_buffer" not in checkpoint:
+                print("no replay buffer beside the checkpoint: it refills from empty (see --save-buffer)")
+            elif buffer is not None:
+                try:
+                    buffer.load_state_dict(checkpoint.pop("replay_buffer"))
+                    print(f"replay buffer restored: {buffer.steps_written} steps of each of {args.num_envs} envs")
+                except ValueError as error:
+                    print(f"replay buffer not restored ({error}): it refills from empty")
+        if PROGRESS == "iteration":
+            self.counters["env_steps"] = self.counters["iteration"] * self.per_iteration
+        start = self.counters["env_steps"]  # whole iterations from there, never past --total-steps
+        self.total_steps = start + max(0, args.total_steps - start) // self.per_iteration * self.per_iteration
+        self.dir = Path(args.out) if args.out else run_dir_of(args.resume) if args.resume else (
+            Path("runs") / f"{args.env}__{ALGORITHM}__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}")
+        (self.dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+        config = {key: list(v) if isinstance(v, tuple) else v for key, v in dataclasses.asdict(args).items()}
+        (self.dir / "config.yaml").write_text(yaml.safe_dump(config))
+        self.logger = MetricsLogger(self.dir, args, start if checkpoint is not None else None)
+        print(f"{ALGORITHM}: {args.env} on {self.device}, {args.num_envs} envs, {self.total_steps} env steps "
+              f"-> {self.dir}")
+        self.bar = tqdm(total=self.total_steps, initial=start, unit="step", unit_scale=True, dynamic_ncols=True,
+                        mininterval=1.0)
+        self.stop: list[int] = []  # the stop signals received
+        self.done = start >= self.total_steps or self.budget_spent()
+        # a stop during the final evaluation left a step_*.pt with the training done, owing that evaluation
+        self.owes_evaluation = self.done and checkpoint is not None and Path(args.resume).name != "final.pt"
+        self.row, self.env_log, self.shown_eval = {}, {}, NAN
+        self.episodes = torch.zeros(3, device=self.device)  # return, length and count of the episodes since a row
+        self.interval_s, self.interval_iterations = 0.0, 0
+        self.mark = time.perf_counter()  # the clock runs from here: the first reset (and compile) is training time
+
+    @property
+    def progress(self) -> float:
+        """The fraction of --total-steps done."""
+        return self.counters["env_steps"] / self.total_steps
+
+    def going(self) -> bool:
+        return not (self.done or self.stop)
+
+    def budget_spent(self) -> bool:
+        return bool(self.args.max_wall_time_s) and self.counters["wall_time_s"] >= self.args.max_wall_time_s
+
+    def tick(self) -> None:
+        """Adds the time since the last tick to the clock; evaluations and checkpoint writes move the mark past
+        themselves, so wall_time_s and env_steps_per_s leave them out."""
+        now = time.perf_counter()
+        self.counters["wall_time_s"] += now - self.mark
+        self.interval_s += now - self.mark
+        self.mark = now
+
+    def track(self, dones: torch.Tensor, infos: dict) -> None:
+        """Adds the episodes that ended at this env step to the next row's train_return and train_length."""
+        self.episodes += torch.stack([(infos["episode_return"] * dones).sum(), (infos["episode_length"] * dones).sum(),
+                                      dones.sum()])
+        self.env_log = infos["log"]
+
+    def iteration_done(self, metrics) -> None:
+        """Counts an iteration, then at their intervals evaluates, logs a row (``metrics()`` adds the script's) and
+        checkpoints; at --total-steps or --max-wall-time-s the run is done, with a last evaluation and row."""
+        args, counters = self.args, self.counters
+        counters["iteration"] += 1
+        counters["env_steps"] += self.per_iteration
+        self.bar.update(self.per_iteration)
+        self.interval_iterations += 1
+        self.tick()
+        self.done = counters["env_steps"] >= self.total_steps or self.budget_spent()
+        due = lambda interval: bool(interval) and counters["iteration"] % interval == 0
+        if due(args.eval_interval) or due(args.log_interval) or self.done:
+            returns, lengths, count = self.episodes.tolist()  # waits for the device: with evaluations, the only sync
+            self.episodes.zero_()
+            extra = {**metrics(), **{f"env/{key}": value.float().mean().item() for key, value in self.env_log.items()}}
+            self.tick()
+            evaluated = due(args.eval_interval) or self.done
+            record = bool(args.render_interval) and (due(args.render_interval) or self.done)
+            eval_return, eval_length = self.evaluation(record) if evaluated else (NAN, NAN)
+            self.shown_eval = eval_return if evaluated else self.shown_eval  # the bar keeps it until the next
+            self.row = {"env_steps": counters["env_steps"], "iteration": counters["iteration"],
+                        "wall_time_s": counters["wall_time_s"],
+                        "env_steps_per_s": self.interval_iterations * self.per_iteration / max(self.interval_s, 1e-9),
+                        "iteration_s": self.interval_s / self.interval_iterations,
+                        "train_return": returns / count if count else NAN,
+                        "train_length": lengths / count if count else NAN,
+                        "eval_return": eval_return, "eval_length": eval_length, **extra}
+            self.logger.log(self.row)
+            self.bar.set_postfix(ret=f"{self.row['train_return']:.3g}", eval=f"{self.shown_eval:.3g}")
+            self.interval_s, self.interval_iterations = 0.0, 0
+        if due(args.save_interval) and not (self.done or self.stop):  # a stop's own checkpoint comes at the end
+            self.checkpoint(f"step_{counters['env_steps']}.pt")
+
+    def evaluation(self, record: bool) -> tuple[float, float]:
+        """Mean eval return and length; NaN when a stop signal cut it short (a partial evaluation is none)."""
+        eval_return, eval_length, frames = evaluate(self.agent, self.eval_envs, record, self.stop)
+        if frames and not self.stop:
+            path = self.dir / f"eval_{self.counters['env_steps']}.mp4"
+            try:
+                import imageio.v2 as imageio
+
+                imageio.mimwrite(path, frames, fps=50, macro_block_size=1)
+            except Exception as error:  # no imageio or ffmpeg: a notice, not a crash
+                tqdm.write(f"video skipped: cannot write {path.name} ({error}); pip install 'imageio[ffmpeg]'")
+        self.mark = time.perf_counter()
+        return (NAN, NAN) if self.stop else (eval_return, eval_length)
+
+    def checkpoint(self, name: str, on_stop: bool = False) -> None:
+        path = self.dir / "checkpoints" / name
+        path.with_suffix(".buffer").unlink(missing_ok=True)  # one of an abandoned branch of the run must not pair
+        save_checkpoint(path, self.agent, self.args, dict(self.counters), self.generators)
+        if self.buffer is not None and self.args.save_buffer in (("always", "on_stop") if on_stop else ("always",)):
+            save_replay_buffer(path, self.buffer)
+        self.mark = time.perf_counter()
+
+    def __enter__(self) -> Run:
+        self.previous = {sig: signal.signal(sig, lambda signum, frame: self.stop.append(signum))
+                         for sig in (signal.SIGTERM, signal.SIGINT)}
+        if self.owes_evaluation:  # logged here once, training no further (cut short again, it stays owed)
+            eval_return, eval_length = self.evaluation(bool(self.args.render_interval))
+            if not self.stop:
+                self.row = {"env_steps": self.counters["env_steps"], "iteration": self.counters["iteration"],
+                            "wall_time_s": self.counters["wall_time_s"], "eval_return": eval_return,
+                            "eval_length": eval_length}
+                self.logger.log(self.row)
+        return self
+
+    def __exit__(self, error_type, *_) -> None:
+        try:
+            if error_type is None:
+                name = f"step_{self.counters['env_steps']}.pt" if self.stop else "final.pt"
+                # ended by --max-wall-time-s, a run is likely to go on under a larger budget: it keeps its buffer
+                self.checkpoint(name, on_stop=bool(self.stop) or self.counters["env_steps"] < self.total_steps)
+                if self.stop:  # (tqdm.write: on a line of its own, not after the progress bar)
+                    tqdm.write(f"stopped by {signal.Signals(self.stop[0]).name}; continue with --resume "
+                               f"{self.dir / 'checkpoints' / name}")
+                for closable in (self.bar, self.logger, self.envs, self.eval_envs):
+                    closable.close()
+        finally:
+            for sig, handler in self.previous.items():
+                signal.signal(sig, handler)
 
 
 class MetricsLogger:
-    """One row per log call to metrics.csv (a column per key logged, in the order first seen),
-    TensorBoard, wandb. Files are touched from the first row on: a run stopped while it starts
-    leaves its run directory's metrics as they were."""
+    """Rows to metrics.csv (a column per key, in the order first logged), TensorBoard and wandb. The files are opened
+    at the first row, so that a run stopped while it starts leaves them as they were; a resumed run's first row drops
+    the rows logged past its checkpoint (``resume_env_steps``), whose training is done again."""
 
     def __init__(self, run_dir: Path, args: Args, resume_env_steps: int | None = None):
-        """A resumed run (``resume_env_steps``: its checkpoint's step) appends under the existing
-        header; its first row drops the rows logged past the checkpoint: that training is done again."""
-        self.run_dir, self.csv_path, self.resume_env_steps = run_dir, run_dir / "metrics.csv", resume_env_steps
-        self.columns: list[str] | None = None
-        self.tensorboard = None
-        self.wandb = None
+        self.path, self.resume_env_steps = run_dir / "metrics.csv", resume_env_steps
+        self.rows, self.columns, self.tensorboard, self.wandb = [], [], None, None
         if args.wandb_project:
             import wandb
 
             self.wandb = wandb.init(project=args.wandb_project, config=dataclasses.asdict(args), dir=str(run_dir))
 
-    def _open(self) -> None:
-        if self.csv_path.exists():
-            with open(self.csv_path, newline="") as f:
-                reader = csv.reader(f)
-                self.columns = next(reader, None)
-                rows = list(reader)
-            if self.columns and "env_steps" in self.columns and self.resume_env_steps is not None:
-                column = self.columns.index("env_steps")
-                readable = [row for row in rows if len(row) == len(self.columns) and _is_number(row[column])]
-                kept = [row for row in readable if float(row[column]) <= self.resume_env_steps]
-                # rewritten even when nothing is dropped: a row torn by a crash would swallow the next
-                self._rewrite(kept)
-                if len(rows) > len(readable):
-                    tqdm.write(f"metrics.csv: dropped {len(rows) - len(readable)} unreadable rows (torn by a crash?)")
-                if len(readable) > len(kept):
-                    tqdm.write(f"metrics.csv: dropped {len(readable) - len(kept)} rows logged after env step "
-                               f"{self.resume_env_steps} (the checkpoint's); the resumed run logs them again")
-        from torch.utils.tensorboard import SummaryWriter
-
-        # purge_step hides TensorBoard events past the checkpoint in the same way
-        self.tensorboard = SummaryWriter(
-            str(self.run_dir), purge_step=None if self.resume_env_steps is None else self.resume_env_steps + 1
-        )
-
-    def _rewrite(self, rows: list[list[str]]) -> None:
-        """metrics.csv becomes the header and ``rows``, whole or not at all (a stop mid-write keeps
-        the old file)."""
-        partial = self.csv_path.with_suffix(".csv.tmp")
-        with open(partial, "w", newline="") as f:
-            csv.writer(f).writerows([self.columns, *rows])
-        os.replace(partial, self.csv_path)
-
-    def log(self, row: dict[str, float]) -> None:
+    def log(self, row: dict) -> None:
+        rewrite = self.tensorboard is None or any(key not in self.columns for key in row)
         if self.tensorboard is None:
-            self._open()
-        new_keys = [key for key in row if key not in (self.columns or ())]
-        if new_keys:
-            # the first row, or a key first logged now (a metric an edited update returns, a resumed
-            # run of an older version): the header widens, and earlier rows get blanks under it
-            rows = []
-            if self.columns is not None:
-                with open(self.csv_path, newline="") as f:
-                    rows = list(csv.reader(f))[1:]
-            self.columns = [*(self.columns or ()), *new_keys]
-            self._rewrite([row + [""] * (len(self.columns) - len(row)) for row in rows])
-        with open(self.csv_path, "a", newline="") as f:
-            csv.DictWriter(f, self.columns).writerow(row)
+            if self.resume_env_steps is not None and self.path.exists():
+                with open(self.path, newline="") as f:
+                    reader = csv.DictReader(f)
+                    self.rows, self.columns = list(reader), list(reader.fieldnames or [])
+                kept = [old for old in self.rows if float(old["env_steps"]) <= self.resume_env_steps]
+                if len(kept) < len(self.rows):
+                    tqdm.write(f"metrics.csv: dropped {len(self.rows) - len(kept)} rows logged after env step "
+                               f"{self.resume_env_steps} (the checkpoint's); the resumed run logs them again")
+                self.rows = kept
+            from torch.utils.tensorboard import SummaryWriter
+
+            # purge_step hides the TensorBoard events past the checkpoint in the same way
+            purge = None if self.resume_env_steps is None else self.resume_env_steps + 1
+            self.tensorboard = SummaryWriter(str(self.path.parent), purge_step=purge)
+        self.rows.append(row)
+        self.columns += [key for key in row if key not in self.columns]
+        if rewrite:  # whole or not at all, under the new header (earlier rows get blanks in a new column)
+            with open(self.path.with_suffix(".tmp"), "w", newline="") as f:
+                writer = csv.DictWriter(f, self.columns, restval="")
+                writer.writeheader()
+                writer.writerows(self.rows)
+            os.replace(self.path.with_suffix(".tmp"), self.path)
+        else:
+            with open(self.path, "a", newline="") as f:
+                csv.DictWriter(f, self.columns, restval="").writerow(row)
         for key, value in row.items():
             if key != "env_steps" and isinstance(value, (int, float)) and math.isfinite(value):
                 self.tensorboard.add_scalar(key, value, row["env_steps"])
@@ -1153,88 +1037,76 @@ class MetricsLogger:
             self.wandb.finish()
 
 
-def save_checkpoint(path: Path, agent: FastSAC, args: Args, counters: dict) -> None:
-    """Everything needed to resume except the replay buffer (gigabytes: save_replay_buffer writes it
-    on its own) and per-env state (envs restart on resume). Written to a temporary file, then
-    renamed, so a crash mid-write never leaves a truncated checkpoint behind."""
-    state = {
-        "algorithm": ALGORITHM,
-        "config": dataclasses.asdict(args),
-        "agent": agent.full_state(),
-        "counters": counters,
-        "rng": rng_state(next(agent.parameters()).device),
-    }
+def save_checkpoint(path: Path, agent, args: Args, counters: dict, generators: dict | None = None) -> None:
+    """All a resume needs but the replay buffer (GiBs: save_replay_buffer) and per-env state (the envs restart),
+    written to a temporary file and renamed: a crash mid-write never leaves half a checkpoint."""
+    state = {"algorithm": TAG, "config": dataclasses.asdict(args), "agent": agent.full_state(), "counters": counters,
+             "rng": rng_state(next(agent.parameters()).device, generators)}
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    torch.save(state, path.with_suffix(".tmp"))
+    os.replace(path.with_suffix(".tmp"), path)
 
 
-def save_replay_buffer(checkpoint_path: Path, buffer: ReplayBuffer) -> None:
-    """Writes <checkpoint>.buffer (temporary file, then rename) and deletes older ones, and any write
-    a kill cut short: each is GiBs."""
+def save_replay_buffer(checkpoint_path: Path, buffer) -> None:
+    """<checkpoint>.buffer, written to a temporary file and renamed; older buffers (GiBs each) and writes cut short
+    are deleted."""
     path = checkpoint_path.with_suffix(".buffer")
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({"algorithm": ALGORITHM, **buffer.state_dict()}, tmp)
-    os.replace(tmp, path)
+    torch.save({"algorithm": TAG, **buffer.state_dict()}, path.with_suffix(".buffer.tmp"))
+    os.replace(path.with_suffix(".buffer.tmp"), path)
     for older in [*path.parent.glob("*.buffer"), *path.parent.glob("*.buffer.tmp")]:
         if older != path:
             older.unlink()
 
 
-@contextlib.contextmanager
-def signals_caught(*signums: int):
-    """Within the block, the given signals are only recorded (in the yielded list), not acted on."""
-    received: list[int] = []
-    previous = {sig: signal.signal(sig, lambda signum, frame: received.append(signum)) for sig in signums}
-    try:
-        yield received
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+def load_optimizer(optimizer: torch.optim.Optimizer, state: dict, lr: float | None = None, **settings) -> None:
+    """Loads ``state`` but keeps this run's capturable/fused flags (a checkpoint moved between CPU and GPU carries
+    the other's, and they decide where Adam's step counters go) and ``settings`` (flags given with --resume take
+    effect); the learning rate, ``lr`` if given, becomes a tensor on this run's device."""
+    device = optimizer.param_groups[0]["lr"].device
+    own = {key: optimizer.param_groups[0][key] for key in ("capturable", "fused")}
+    optimizer.load_state_dict({**state, "param_groups": [{**group, **own, **settings}
+                                                         for group in state["param_groups"]]})
+    for group in optimizer.param_groups:
+        group["lr"] = torch.tensor(float(group["lr"]) if lr is None else lr, device=device)
 
 
-def rng_state(device: torch.device) -> dict:
-    """The random generators' states; of the GPUs', only the training device's, so that a run saved
-    on an 8-GPU node resumes on a 1-GPU one."""
-    return {"torch": torch.get_rng_state(),
-            "cuda": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
-            "numpy": np.random.get_state(), "python": random.getstate()}
+def rng_state(device: torch.device, generators: dict | None = None) -> dict:
+    """The global generators' states and those of ``generators``; of the GPUs', only the training device's (a run
+    saved on an 8-GPU node resumes on a 1-GPU one)."""
+    return {"torch": torch.get_rng_state(), "cuda": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
+            "numpy": np.random.get_state(), "python": random.getstate(),
+            "generators": {name: generator.get_state() for name, generator in (generators or {}).items()}}
 
 
-def restore_rng(rng: dict, device: torch.device) -> None:
+def restore_rng(rng: dict, device: torch.device, generators: dict | None = None) -> None:
     torch.set_rng_state(rng["torch"])
-    cuda = rng["cuda"]
-    if isinstance(cuda, list):  # checkpoints from before rng_state held every visible GPU's state
-        index = device.index or 0
-        cuda = cuda[index] if index < len(cuda) else None
-    if cuda is not None and device.type == "cuda":
-        torch.cuda.set_rng_state(cuda, device)
+    if rng["cuda"] is not None and device.type == "cuda":
+        torch.cuda.set_rng_state(rng["cuda"], device)
     np.random.set_state(rng["numpy"])
     random.setstate(rng["python"])
+    for name, generator in (generators or {}).items():
+        generator.set_state(rng["generators"][name])
 
 
-def write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
-    try:
-        import imageio.v2 as imageio
-
-        imageio.mimwrite(path, frames, fps=fps, macro_block_size=1)
-    except Exception as error:  # no imageio / ffmpeg: a notice, not a crash
-        tqdm.write(f"video skipped: cannot write {path.name} ({error}); pip install 'imageio[ffmpeg]'")
+def free_memory(device: torch.device) -> int | None:
+    """Bytes free on ``device``: the CUDA allocator's, or the host's MemAvailable (a container's own limit may be
+    lower); None where unknown. On the CPU a larger allocation fails with a traceback, or overcommits and is killed."""
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0]
+    with contextlib.suppress(OSError, ValueError, StopIteration), open("/proc/meminfo") as f:
+        return 1024 * int(next(line for line in f if line.startswith("MemAvailable:")).split()[1])
+    return None
 
 
 @torch.no_grad()
-def evaluate(agent: FastSAC, eval_envs, record: bool,
-             interrupt: list | None = None) -> tuple[float, float, list[np.ndarray]]:
-    """Runs every eval env for one episode with the deterministic policy tanh(mean); returns the mean
-    return, the mean length and (if ``record``) the frames of eval env 0. A non-empty ``interrupt``
-    (a stop signal arrived) ends it early, so that a preempted run checkpoints within its grace period."""
+def evaluate(agent, eval_envs, record: bool, interrupt: list | None = None) -> tuple[float, float, list]:
+    """One episode of every eval env with the deterministic policy: the mean return and length and (``record``) eval
+    env 0's frames. A stop signal in ``interrupt`` ends it early, so that a preempted run checkpoints in its grace
+    period; envs without a time limit stop at 1000 steps, counted with their return and length so far."""
     obs, critic_obs = eval_envs.reset()
     finished = torch.zeros(eval_envs.num_envs, dtype=torch.bool, device=obs.device)
-    returns = torch.zeros(eval_envs.num_envs, device=obs.device)
-    lengths = torch.zeros(eval_envs.num_envs, device=obs.device)
-    frames: list[np.ndarray] = []
-    # envs with no time limit would never finish: cap them at 1000 steps
+    returns = torch.zeros(len(finished), device=obs.device)
+    lengths, frames = torch.zeros_like(returns), []
     for _ in range(eval_envs.max_episode_length or 1000):
         if record:
             try:
@@ -1242,266 +1114,26 @@ def evaluate(agent: FastSAC, eval_envs, record: bool,
             except NotImplementedError as reason:
                 tqdm.write(f"video skipped: {reason}")
                 record, frames = False, []
-        actions = agent.act(agent.normalize(obs, critic_obs)[0])
-        obs, _, dones, infos = eval_envs.step(actions)
-        newly_done = dones & ~finished
-        returns = torch.where(newly_done, infos["episode_return"], returns)
-        lengths = torch.where(newly_done, infos["episode_length"].float(), lengths)
+        obs, _, dones, infos = eval_envs.step(agent.act(agent.normalize(obs, critic_obs)[0]))
+        critic_obs, ended = infos["critic_obs"], dones & ~finished
+        returns = torch.where(ended, infos["episode_return"], returns)
+        lengths = torch.where(ended, infos["episode_length"].float(), lengths)
         finished |= dones
-        critic_obs = infos["critic_obs"]
         if finished.all() or interrupt:
             break
-    # envs still running at the cap count with their return and length so far
     returns = torch.where(finished, returns, infos["episode_return"])
     lengths = torch.where(finished, lengths, infos["episode_length"].float())
     return returns.mean().item(), lengths.mean().item(), frames
 
 
-# ----------------------------------------------------------------------------------------------
-# Training
-# ----------------------------------------------------------------------------------------------
-
-
-def train(args: Args, checkpoint: dict | None = None) -> dict:
-    """Trains and returns the last logged metrics row."""
-    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                          ("cpu" if args.device == "auto" else args.device))
-    on_cuda = device.type == "cuda"
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    env_options = env_options_of(args)
-    envs = make_env(args.env, args.num_envs, args.seed, device, **env_options)
-    # Evaluation never runs on the training envs: their episodes would be cut.
-    # --num-workers need not divide --num-eval-envs: the eval envs take the auto rule, capped by it
-    eval_workers = None if args.num_workers is None else auto_num_workers(args.num_eval_envs, args.num_workers)
-    eval_envs = make_env(args.env, args.num_eval_envs, args.seed + 10_000, device, render=args.render_interval > 0,
-                         **{**env_options, "num_workers": eval_workers})
-
-    agent = FastSAC(args, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
-    buffer = ReplayBuffer(args.num_envs, args.buffer_size, envs.num_obs, envs.num_critic_obs, envs.num_actions, device)
-    counters = {"iteration": 0, "updates": 0, "wall_time_s": 0.0}
-    total_iterations = max(1, args.total_steps // args.num_envs)
-    if checkpoint is not None:
-        try:  # shapes and contents only meet the agent here (load_checkpoint checked the layout)
-            agent.load_full_state(checkpoint["agent"])
-            restore_rng(checkpoint["rng"], device)
-        except torch.OutOfMemoryError:  # a RuntimeError too, but not a checkpoint that does not fit
-            raise
-        except (KeyError, RuntimeError, TypeError, ValueError) as error:
-            raise ConfigError(f"checkpoint {args.resume} does not load into {args.env}'s agent "
-                              f"({' '.join(str(error).split())}); resume a checkpoint fast_sac.py wrote for "
-                              "this env, or start a new run") from None
-        counters.update(checkpoint["counters"])
-        # the schedule from this run's flags (--critic-lr, --total-steps, ...) from the first update on
-        agent.set_learning_rates(counters["iteration"] / total_iterations)
-        if "replay_buffer" in checkpoint:
-            try:
-                buffer.load_state_dict(checkpoint.pop("replay_buffer"))
-                print(f"replay buffer restored: {buffer.steps_written} steps of each of {args.num_envs} envs")
-            except ValueError as error:
-                print(f"replay buffer not restored ({error}): it refills from empty")
-        else:
-            print("no replay buffer beside the checkpoint: it refills from empty (see --save-buffer)")
-
-    # --- speed switches, applied once the functions exist ---
-    use_amp = args.amp == "on" or (args.amp == "auto" and on_cuda)
-    agent.autocast["enabled"] = use_amp
-    update_critic, update_actor = agent.update_critic, agent.update_actor
-    policy = agent.explore
-    if args.compile == "on" or (args.compile == "auto" and on_cuda):
-        # TorchInductor's compiled graphs are kept beside JAX's compilations, so that a machine's
-        # later runs load them; a TORCHINDUCTOR_CACHE_DIR the user set wins, and
-        # TORCHINDUCTOR_FX_GRAPH_CACHE=0 TORCHINDUCTOR_AUTOGRAD_CACHE=0 turn caching off.
-        os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", user_cache_dir("inductor"))
-        mode = args.compile_mode if on_cuda else None
-        update_critic = torch.compile(update_critic, mode=mode)
-        update_actor = torch.compile(update_actor, mode=mode)
-        policy = torch.compile(policy, mode=mode)
-    # --overlap: the card runs an iteration's updates while the simulator steps (JAX's kernels, or
-    # CPU workers while the host waits), on a stream of their own so that the env step, which waits
-    # for the default stream's actions, does not also wait for them. Safe because the update stream
-    # first waits for all the default stream did (the last insert, the normaliser update, this
-    # policy call), the env step reads only the actions, and the default stream waits for the
-    # updates before the insert and the next policy call, which read or write what they touch.
-    update_stream = torch.cuda.Stream(device) if args.overlap and on_cuda else None
-
-    def run_updates() -> None:
-        """num_updates critic updates (and every policy_frequency-th, an actor update), queued on
-        update_stream where there is one; nothing here waits for the device."""
-        if update_stream is not None:
-            update_stream.wait_stream(torch.cuda.current_stream(device))
-        with torch.cuda.stream(update_stream) if update_stream is not None else contextlib.nullcontext():
-            for _ in range(args.num_updates):
-                batch = buffer.sample(args.batch_size, args.num_steps, args.gamma)
-                if on_cuda:
-                    torch.compiler.cudagraph_mark_step_begin()
-                # clone: CUDA-graph outputs are overwritten by the next replay
-                update_metrics.update({k: v.clone() for k, v in update_critic(batch).items()})
-                counters["updates"] += 1
-                if counters["updates"] % args.policy_frequency == 0:
-                    update_metrics.update({k: v.clone() for k, v in update_actor(batch).items()})
-                agent.soft_update()
-            agent.set_learning_rates(counters["iteration"] / total_iterations)
-
-    run_dir = Path(args.out) if args.out else (
-        run_dir_of(args.resume) if args.resume
-        else Path("runs") / f"{args.env}__{ALGORITHM}__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
-    )
-    (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
-    with open(run_dir / "config.yaml", "w") as f:
-        yaml.safe_dump({k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(args).items()}, f)
-    logger = MetricsLogger(run_dir, args, counters["iteration"] * args.num_envs if checkpoint is not None else None)
-    print(f"{ALGORITHM}: {args.env} on {device}, {args.num_envs} envs, {total_iterations} iterations -> {run_dir}")
-
-    progress = tqdm(total=total_iterations * args.num_envs, initial=counters["iteration"] * args.num_envs,
-                    unit="step", unit_scale=True, dynamic_ncols=True, mininterval=1.0)
-    clock_start = time.perf_counter()
-    obs, critic_obs = envs.reset()  # the first reset (and its compile) counts as training time
-    counters["wall_time_s"] += time.perf_counter() - clock_start
-    # Episode statistics accumulate on the device and are read only at logging time.
-    episode_return_sum = torch.zeros((), device=device)
-    episode_length_sum = torch.zeros((), device=device)
-    episode_count = torch.zeros((), device=device)
-    update_metrics: dict[str, torch.Tensor] = {}
-    row: dict[str, float] = {}
-    last_eval = (float("nan"), float("nan"))
-    shown_eval_return = float("nan")  # the progress bar keeps the newest evaluation until the next
-    interval_start, interval_iterations = time.perf_counter(), 0
-    # a restored replay buffer counts towards learning_starts
-    collect_first = max(args.learning_starts, args.num_steps) - buffer.steps_written
-    first_update_iteration = counters["iteration"] + max(0, collect_first)
-
-    def checkpoint_now(name: str, on_stop: bool = False) -> None:
-        path = run_dir / "checkpoints" / name
-        # a buffer under this name from an abandoned branch of the run must not pair with it
-        path.with_suffix(".buffer").unlink(missing_ok=True)
-        save_checkpoint(path, agent, args, dict(counters))
-        if args.save_buffer == "always" or (on_stop and args.save_buffer == "on_stop"):
-            save_replay_buffer(path, buffer)
-
-    def budget_spent(seconds: float) -> bool:
-        return bool(args.max_wall_time_s) and seconds >= args.max_wall_time_s
-
-    # SIGTERM (a cluster's preemption, `timeout`) or Ctrl-C ends the iteration in flight, then the
-    # run writes a checkpoint to resume from and stops cleanly.
-    with signals_caught(signal.SIGTERM, signal.SIGINT) as stop_signal:
-
-        def evaluate_now(record: bool) -> tuple[float, float]:
-            """Mean eval return and length (NaN when a stop signal cut the evaluation short: a partial
-            evaluation is no evaluation), writing the episode's video when recorded."""
-            eval_return, eval_length, frames = evaluate(agent, eval_envs, record, stop_signal)
-            if stop_signal:
-                return float("nan"), float("nan")
-            if frames:
-                write_video(run_dir / f"eval_{counters['iteration'] * args.num_envs}.mp4", frames, fps=50)
-            return eval_return, eval_length
-
-        # The loop ends only where done_training is decided, so its last iteration evaluates.
-        done_training = counters["iteration"] >= total_iterations or budget_spent(counters["wall_time_s"])
-        # A stop signal during the final evaluation leaves a step_*.pt with the training done, so the
-        # loop below never runs on resume: run (and log) that evaluation here, training no further.
-        # final.pt's was logged already. Cut short again, it stays owed (the step_*.pt below).
-        if done_training and checkpoint is not None and Path(args.resume).name != "final.pt":
-            eval_return, eval_length = evaluate_now(bool(args.render_interval))
-            if not stop_signal:
-                row = {"env_steps": counters["iteration"] * args.num_envs, "iteration": counters["iteration"],
-                       "wall_time_s": counters["wall_time_s"], "eval_return": eval_return, "eval_length": eval_length}
-                logger.log(row)
-        while not done_training and not stop_signal:
-            iteration_start = time.perf_counter()
-            eval_time = 0.0  # wall_time_s leaves evaluations out: their cost depends on eval_interval
-            iteration = counters["iteration"]
-            with torch.no_grad():
-                if args.obs_normalization:
-                    agent.obs_norm.update(obs)
-                    agent.critic_obs_norm.update(critic_obs)
-                actions = policy(agent.normalize(obs, critic_obs)[0])
-            updating = iteration >= first_update_iteration
-            if updating and args.overlap:  # from the buffer as it is before this step
-                run_updates()
-            next_obs, rewards, dones, infos = envs.step(actions)
-            if update_stream is not None:
-                torch.cuda.current_stream(device).wait_stream(update_stream)
-            buffer.extend(obs, critic_obs, actions, rewards, dones, infos["time_outs"],
-                          infos["final_obs"], infos["final_critic_obs"])
-            if args.reward_normalization:
-                agent.reward_scale.update(rewards, dones)
-            episode_return_sum += (infos["episode_return"] * dones).sum()
-            episode_length_sum += (infos["episode_length"] * dones).sum()
-            episode_count += dones.sum()
-            obs, critic_obs = next_obs, infos["critic_obs"]
-
-            if updating and not args.overlap:  # from the buffer with this step's transition in it
-                run_updates()
-            counters["iteration"] = iteration = iteration + 1
-            progress.update(args.num_envs)
-            interval_iterations += 1
-
-            done_training = iteration >= total_iterations or budget_spent(
-                counters["wall_time_s"] + time.perf_counter() - iteration_start
-            )
-            if args.eval_interval and iteration % args.eval_interval == 0 or done_training:
-                record = bool(args.render_interval) and (iteration % args.render_interval == 0 or done_training)
-                eval_start = time.perf_counter()
-                last_eval = evaluate_now(record)
-                shown_eval_return = last_eval[0]
-                eval_time = time.perf_counter() - eval_start
-            if args.log_interval and iteration % args.log_interval == 0 or done_training or (
-                args.eval_interval and iteration % args.eval_interval == 0
-            ):
-                elapsed = time.perf_counter() - interval_start
-                count = episode_count.item()
-                row = {
-                    "env_steps": iteration * args.num_envs,
-                    "iteration": iteration,
-                    "wall_time_s": counters["wall_time_s"] + time.perf_counter() - iteration_start - eval_time,
-                    "env_steps_per_s": interval_iterations * args.num_envs / max(elapsed - eval_time, 1e-9),
-                    "train_return": episode_return_sum.item() / count if count else float("nan"),
-                    "train_length": episode_length_sum.item() / count if count else float("nan"),
-                    "eval_return": last_eval[0],
-                    "eval_length": last_eval[1],
-                    **dict.fromkeys(UPDATE_METRICS, float("nan")), **{k: v.item() for k, v in update_metrics.items()},
-                    "critic_lr": agent.critic_optimizer.param_groups[0]["lr"].item(),
-                    "actor_lr": agent.actor_optimizer.param_groups[0]["lr"].item(),
-                    **{f"env/{k}": v.float().mean().item() for k, v in infos["log"].items()},
-                }
-                logger.log(row)
-                progress.set_postfix(ret=f"{row['train_return']:.3g}", eval=f"{shown_eval_return:.3g}")
-                last_eval = (float("nan"), float("nan"))
-                episode_return_sum.zero_(), episode_length_sum.zero_(), episode_count.zero_()
-                interval_start, interval_iterations = time.perf_counter(), 0
-            counters["wall_time_s"] += time.perf_counter() - iteration_start - eval_time
-            # a stop signal's own checkpoint (below) is this one: written once, with its buffer
-            if args.save_interval and iteration % args.save_interval == 0 and not (done_training or stop_signal):
-                save_start = time.perf_counter()
-                checkpoint_now(f"step_{iteration * args.num_envs}.pt")
-                # env_steps_per_s leaves the write out, as wall_time_s does
-                interval_start += time.perf_counter() - save_start
-        if stop_signal:
-            name = f"step_{counters['iteration'] * args.num_envs}.pt"
-            checkpoint_now(name, on_stop=True)
-            # (tqdm.write: on a line of its own, not after the progress bar)
-            tqdm.write(f"stopped by {signal.Signals(stop_signal[0]).name}; continue with --resume "
-                       f"{run_dir / 'checkpoints' / name}")
-        else:
-            # ended by --max-wall-time-s, a run is likely to go on under a larger budget (reproduce.py)
-            checkpoint_now("final.pt", on_stop=counters["iteration"] < total_iterations)
-    progress.close()
-    logger.close()
-    envs.close()
-    eval_envs.close()
-    return row
-
-
 def main(argv: list[str] | None = None) -> dict:
+    """Trains as the command line says; returns the last metrics row."""
     try:
-        args, checkpoint = parse_args(argv)
-        return train(args, checkpoint)
+        return train(*parse_args(argv))
     except (ConfigError, EnvError) as error:  # train() raises EnvError only while building envs
-        sys.exit(f"fast_sac.py: error: {error}")
-    except KeyboardInterrupt:  # Ctrl-C outside the training loop, which catches it itself (env start-up, compiles)
-        print("\nfast_sac.py: interrupted outside the training loop; checkpoints written so far are kept",
+        sys.exit(f"{SCRIPT}: error: {error}")
+    except KeyboardInterrupt:  # Ctrl-C outside the training loop (env start-up, compiles), which catches its own
+        print(f"\n{SCRIPT}: interrupted outside the training loop; checkpoints written so far are kept",
               file=sys.stderr)
         sys.exit(128 + signal.SIGINT)
 

@@ -35,6 +35,7 @@ defaults:
   physics_impl: jax
   menagerie_path: null
   num_workers: null              # CPU suites' worker processes; null: the largest divisor of num_envs up to the CPU count
+  nan_injection_rate: 0.0        # fault injection: the probability that an env's observation turns NaN at a step
   # shared by the off-policy scripts
   gamma: 0.99
   save_buffer: on_stop           # the replay buffer beside the checkpoint a stop signal leaves

@@ -67,11 +67,10 @@ def test_a_stop_signal_cuts_an_evaluation_short(monkeypatch, module, tiny, per_i
     steps = []
     step = type(envs).step
     monkeypatch.setattr(type(envs), "step", lambda self, actions: (steps.append(1), step(self, actions))[1])
-    policy = [agent.act] if module is ppo_baseline else []
-    _, length, _ = module.evaluate(agent, *policy, envs, False)
+    _, length, _ = module.evaluate(agent, envs, False)
     assert len(steps) == 200 and length == 200  # Pendulum's episodes last 200 steps
     steps.clear()
-    module.evaluate(agent, *policy, envs, False, [15])  # SIGTERM has arrived
+    module.evaluate(agent, envs, False, [15])  # SIGTERM has arrived
     assert len(steps) == 1
     envs.close()
 
@@ -119,8 +118,7 @@ def test_an_evaluation_of_envs_without_a_time_limit_stops_at_1000_steps(monkeypa
     step = type(envs).step
     monkeypatch.setattr(type(envs), "step",
                         lambda self, actions: (lambda out: (rewards.append(out[1]), out)[1])(step(self, actions)))
-    policy = [agent.act] if module is ppo_baseline else []
-    mean_return, mean_length, _ = module.evaluate(agent, *policy, envs, False)
+    mean_return, mean_length, _ = module.evaluate(agent, envs, False)
     assert len(rewards) == 1000 and mean_length == 1000  # neither env ended: both count at the cap
     assert mean_return == pytest.approx(torch.stack(rewards).sum(0).mean().item(), rel=1e-5)
     envs.close()

@@ -92,8 +92,8 @@ def _fast_td3_policy(config: dict, modules: dict) -> tuple[nn.Module, type, str]
     import fast_td3
 
     hidden = tuple(config["actor_hidden_dims"])
-    num_obs = modules["actor.net.0.weight"].shape[1]
-    num_actions = modules[f"actor.net.{2 * len(hidden)}.bias"].shape[0]
+    num_obs = modules["actor.0.weight"].shape[1]  # the Actor is an nn.Sequential: Linear, ReLU, ..., Linear, Tanh
+    num_actions = modules[f"actor.{2 * len(hidden)}.bias"].shape[0]
     actor = fast_td3.Actor(num_obs, num_actions, hidden, config["actor_init_scale"])
     actor.load_state_dict(_sub_state(modules, "actor."))
     return actor, fast_td3.RunningNorm, "deterministic actor tanh(MLP(obs)) of fast_td3.py"
@@ -121,14 +121,14 @@ def _ppo_policy(config: dict, modules: dict) -> tuple[nn.Module, type, str]:
     return _PpoMean(actor), ppo_baseline.RunningNorm, "Gaussian mean of ppo_baseline.py, clamped to [-1, 1]"
 
 
-POLICY_BUILDERS = {"fast_td3": _fast_td3_policy, "fast_sac": _fast_sac_policy, "ppo": _ppo_policy}
+POLICY_BUILDERS = {"fast_td3": _fast_td3_policy, "fast_sac": _fast_sac_policy, "ppo_baseline": _ppo_policy}
 # env steps of a checkpoint's counters (fast_td3.py counts them; the others count iterations)
 ENV_STEPS = {
     "fast_td3": lambda counters, config: counters["env_steps"],
     "fast_sac": lambda counters, config: counters["iteration"] * config["num_envs"],
-    "ppo": lambda counters, config: counters["iteration"] * config["num_envs"] * config["num_steps_per_env"],
+    "ppo_baseline": lambda counters, config: counters["iteration"] * config["num_envs"] * config["num_steps_per_env"],
 }
-WRITERS = {"fast_td3": "fast_td3.py", "fast_sac": "fast_sac.py", "ppo": "ppo_baseline.py"}
+WRITERS = {tag: f"{tag}.py" for tag in POLICY_BUILDERS}  # a checkpoint's tag names the script that wrote it
 
 
 class DeployedPolicy(nn.Module):

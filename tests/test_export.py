@@ -141,8 +141,8 @@ def test_the_sidecar_round_trips(checkpoints, tmp_path, fmt):
     assert ppo_baseline.Args(**config) == ppo_baseline.Args(**checkpoint["config"])
     assert sidecar["counters"] == checkpoint["counters"]
     assert sidecar["step"] == checkpoint["counters"]["iteration"] * 2 * 8  # iterations x envs x steps per env
-    assert (sidecar["format"], sidecar["file"], sidecar["algorithm"], sidecar["task"]) == (fmt, out.name, "ppo",
-                                                                                           "Pendulum-v1")
+    assert (sidecar["format"], sidecar["file"], sidecar["algorithm"], sidecar["task"]) == (
+        fmt, out.name, "ppo_baseline", "Pendulum-v1")
     assert sidecar["observation"]["size"] == 3 and sidecar["action"]["size"] == 1
     assert [entry["name"] for entry in sidecar["observation"]["layout"]] == ["cos_theta", "sin_theta", "theta_dot"]
     assert sidecar["observation"]["normalizer"].startswith("folded in: (obs - mean) / (sqrt(var) + 0.01)")

@@ -89,7 +89,7 @@ class Args(EnvOptions):  # the env options (--episode-length, ..., --num-workers
     log_interval: int  # iterations between metrics rows
     eval_interval: int  # iterations between evaluations of the deterministic policy (0: only at the end)
     save_interval: int  # iterations between checkpoints (one is always written at the end)
-    # the replay buffer beside checkpoints (GiBs): a stop signal's and a --max-wall-time-s final.pt's, all, or none
+    # replay buffer files (GiBs; a resume without one collapses for a while) beside: runs stopped short, all, none
     save_buffer: Literal["on_stop", "always", "never"]
     render_interval: int  # iterations between MP4 videos of an evaluation (0: none; a multiple of eval_interval)
     compile: Literal["auto", "on", "off"]  # torch.compile the updates and the policy; auto: on for CUDA

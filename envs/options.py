@@ -15,7 +15,7 @@ class EnvOptions:
     push_perturbations: bool = False  # Playground: random pushes (T1/G1/Go1 joystick tasks); off as in the report
     tuned_reward: bool = False  # Playground T1/G1: the FastTD3-tuned reward scales (gait figure, sim-to-real)
     physics_impl: str = "jax"  # Playground physics backend: jax (MJX) or warp (needs warp-lang)
-    menagerie_path: str | None = None  # MuJoCo Menagerie checkout for robot models (None: $MENAGERIE_PATH)
+    menagerie_path: str | None = None  # MuJoCo Menagerie checkout for robot models; $MENAGERIE_PATH when unset
     # CPU suites' worker processes, each stepping num_envs / num_workers envs (None: the largest divisor of
     # num_envs up to the CPU count); the eval envs take the largest divisor of num_eval_envs up to both
     num_workers: int | None = None

@@ -405,7 +405,7 @@ def train(args: Args, checkpoint: dict | None = None) -> dict:
     update_critic, update_actor, policy = speed_switches(args, device, agent, agent.update_critic, agent.update_actor,
                                                          agent.act)
     run = Run(args, checkpoint, agent, envs, eval_envs, buffer, generators={"exploration": noise.generator})
-    if checkpoint is not None and args.use_target_actor and not checkpoint["config"]["use_target_actor"]:
+    if checkpoint is not None and args.use_target_actor and not checkpoint["config"].get("use_target_actor"):
         agent.target_actor.load_state_dict(agent.actor.state_dict())  # unused so far, it never left the first weights
     # NaN until the first update, so that every metric has a column from the first row on
     metrics = dict.fromkeys(("critic_loss", "q_mean", "critic_grad_norm", "actor_loss", "actor_grad_norm"),
@@ -550,11 +550,12 @@ def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
 
     spec, fields, config = mapping(spec, "the file"), {field.name for field in dataclasses.fields(Args)}, {}
     suites, tasks = mapping(spec.get("suites"), "suites"), mapping(spec.get("tasks"), "tasks")
+    sections = {*spec.get("sections", ()), ALGORITHM}  # the scripts' names, listed in the file
     for where, layer in [("defaults", spec.get("defaults")), (f"suites.{suite}", suites.get(suite)),
                          (f"tasks.{env_name}", tasks.get(env_name))]:
         layer = mapping(layer, where)
         # a plain key is every script's (but OTHER_SCRIPTS_PLAIN_KEYS): one this script does not read is a typo
-        plain = {key: value for key, value in layer.items() if key != ALGORITHM and not isinstance(value, dict)}
+        plain = {key: value for key, value in layer.items() if key not in sections}
         if unknown := sorted(set(plain) - fields - OTHER_SCRIPTS_PLAIN_KEYS):
             raise ConfigError(f"{path.name}: {where} has keys {unknown} that {SCRIPT} does not read; fix their "
                               "spelling, or move a key of one script into that script's section")

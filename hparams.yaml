@@ -12,6 +12,9 @@
 # and learning_starts count iterations, as in the FastTD3 report, so that they do not change when
 # num_envs does. Tuned values: ../shared/reference/HPARAMS.md (the FastTD3 report's release).
 
+# The names a script's section may have (each script's ALGORITHM); any other key of a layer is a plain key.
+sections: [fast_td3, fast_sac, ppo]
+
 defaults:
   seed: 1
   device: auto

@@ -501,11 +501,12 @@ def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
 
     spec, fields, config = mapping(spec, "the file"), {field.name for field in dataclasses.fields(Args)}, {}
     suites, tasks = mapping(spec.get("suites"), "suites"), mapping(spec.get("tasks"), "tasks")
+    sections = {*spec.get("sections", ()), ALGORITHM}  # the scripts' names, listed in the file
     for where, layer in [("defaults", spec.get("defaults")), (f"suites.{suite}", suites.get(suite)),
                          (f"tasks.{env_name}", tasks.get(env_name))]:
         layer = mapping(layer, where)
         # a plain key is every script's (but OTHER_SCRIPTS_PLAIN_KEYS): one this script does not read is a typo
-        plain = {key: value for key, value in layer.items() if key != ALGORITHM and not isinstance(value, dict)}
+        plain = {key: value for key, value in layer.items() if key not in sections}
         if unknown := sorted(set(plain) - fields - OTHER_SCRIPTS_PLAIN_KEYS):
             raise ConfigError(f"{path.name}: {where} has keys {unknown} that {SCRIPT} does not read; fix their "
                               "spelling, or move a key of one script into that script's section")

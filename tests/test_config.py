@@ -48,6 +48,21 @@ def test_a_misspelled_plain_key_stops_every_script(tmp_path):
                                      "read; fix their spelling, or move a key of one script into that script's section")
 
 
+def test_a_misspelled_section_stops_every_script(tmp_path):
+    """A mapping under a name that hparams.yaml's sections: list does not hold is a plain key, which no script reads."""
+    spec = yaml.safe_load(yaml.safe_dump(SPEC))
+    spec["tasks"]["Pendulum-v1"]["fast_tdd3"] = {"num_updates": 4}
+    path = tmp_path / "hparams.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    for script, module in SCRIPTS.items():
+        with pytest.raises(module.ConfigError) as raised:
+            module.load_layers("Pendulum-v1", "gymnasium", path)
+        name = "ppo_baseline" if script == "ppo" else script
+        assert str(raised.value) == (f"hparams.yaml: tasks.Pendulum-v1 has keys ['fast_tdd3'] that {name}.py does not "
+                                     "read; fix their spelling, or move a key of one script into that script's section")
+    assert set(SPEC["sections"]) == set(SCRIPTS)
+
+
 def test_every_script_section_key_is_a_field_of_that_script():
     for where, layer in layers():
         for script, module in SCRIPTS.items():

@@ -1,9 +1,10 @@
 #!/bin/bash
 # The GPU-host measurements of the speed work, one after another on one machine (one GPU):
-#   1. startup, cold: fast_td3.py on T1JoystickFlat with empty compilation caches, until its first
-#      metrics row after the first updates (--log-interval 20; updates start at iteration 10);
-#   2. scripts/benchmark.py at 1024 envs (--profile), then at 4096 envs (--buffer-size 2560;
-#      BENCH_4096=0 skips it);
+#   1. startup, cold: fast_td3.py on T1JoystickFlat (with TD3_EXTRA) on a fresh machine, whose
+#      compilation caches are empty, until its first metrics row after the first updates
+#      (--log-interval 20); it fills the caches for the steps below;
+#   2. scripts/benchmark.py at 4096 envs (BENCH_4096_EXTRA, default --buffer-size 2560;
+#      BENCH_4096=0 skips it), then at 1024 envs with --profile;
 #   3. fast_td3.py on T1JoystickFlat for MAXT s of wall_time_s with the caches now warm (its
 #      startup is the warm figure);
 #   4. ppo_baseline.py on T1JoystickFlat for MAXT s (PPO=0 skips it).
@@ -15,9 +16,9 @@
 # Exit status 0: all finished; 3: still running (call again on the same machine). Run it from the
 # repository root with the wheels in .whl/ and the Menagerie stand-in in menagerie/
 # (scripts/gpu_host_env.sh). Overrides: MAXT (600), TD3_EVAL (2000 iterations), PPO_EVAL (90), PPO, COLD, BENCH_4096,
-# TD3_EXTRA, PPO_EXTRA (more flags).
+# BENCH_4096_EXTRA, TD3_EXTRA, PPO_EXTRA (more flags).
 STATE=/tmp/speed_runs; RUNS=runs/speed_runs
-export MAXT TD3_EVAL PPO_EVAL PPO COLD BENCH_4096 TD3_EXTRA PPO_EXTRA
+export MAXT TD3_EVAL PPO_EVAL PPO COLD BENCH_4096 BENCH_4096_EXTRA TD3_EXTRA PPO_EXTRA
 
 first_row_after() {  # seconds from $1 (epoch) until $2 has a data row; waits for pid $3
   while kill -0 "$3" 2>/dev/null; do
@@ -30,21 +31,21 @@ first_row_after() {  # seconds from $1 (epoch) until $2 has a data row; waits fo
 if [ "$1" = --drive ]; then
   source scripts/gpu_host_env.sh || { echo "setup failed" > $STATE/done; exit 1; }
   T1="--env T1JoystickFlat --save-buffer never"
-  # 1. cold start: caches of their own, empty (COLD=0 skips it)
+  # 1. cold start, with the TD3 run's flags, into the (empty) caches of a fresh machine, so that
+  #    they are warm for everything after it (COLD=0 skips it)
   [ "${COLD:-1}" = 1 ] && {
   t0=$(( $(date +%s%N) / 1000000 ))
-  JAX_COMPILATION_CACHE_DIR=$STATE/cold/jax TORCHINDUCTOR_CACHE_DIR=$STATE/cold/inductor \
-    python3 fast_td3.py $T1 --out $RUNS/cold --total-steps $((1024 * 60)) --eval-interval 0 \
-    --log-interval 20 --save-interval 0 > $STATE/cold.log 2>&1 &
+  python3 fast_td3.py $T1 --out $RUNS/cold --max-wall-time-s 400 --eval-interval 0 \
+    --log-interval 20 --save-interval 0 $TD3_EXTRA > $STATE/cold.log 2>&1 &
   pid=$!
   echo "cold_first_row_ms $(first_row_after $t0 $RUNS/cold/metrics.csv $pid)" >> $STATE/startup.txt
   kill -TERM $pid 2>/dev/null; wait  # the figure is taken: no final evaluation
   }
-  # 2. the benchmark (it fills the warm caches of .cache/ for the run below)
+  # 2. the benchmark at 4096 envs (BENCH_4096_EXTRA: its fast_td3 flags), then 1024 with --profile
+  [ "${BENCH_4096:-1}" = 1 ] && python3 scripts/benchmark.py --env T1JoystickFlatTerrain --num-envs 4096 \
+    --out $STATE/bench_4096.json -- ${BENCH_4096_EXTRA:---buffer-size 2560} > $STATE/bench_4096.log 2>&1
   python3 scripts/benchmark.py --env T1JoystickFlatTerrain --num-envs 1024 --profile \
     --out $STATE/bench_1024.json > $STATE/bench_1024.log 2>&1
-  [ "${BENCH_4096:-1}" = 1 ] && python3 scripts/benchmark.py --env T1JoystickFlatTerrain --num-envs 4096 --out $STATE/bench_4096.json \
-    -- --buffer-size 2560 > $STATE/bench_4096.log 2>&1
   # 3. ten minutes of FastTD3, caches warm
   t0=$(( $(date +%s%N) / 1000000 ))
   python3 fast_td3.py $T1 --out $RUNS/td3 --max-wall-time-s "${MAXT:-600}" --eval-interval "${TD3_EVAL:-2000}" \

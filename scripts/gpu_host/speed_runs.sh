@@ -60,8 +60,9 @@ import sys, torch
 checkpoint = torch.load(sys.argv[-1], map_location="cpu", weights_only=False)
 modules = checkpoint["agent"]["modules"]
 keep = {k: v for k, v in modules.items() if k.startswith(("actor.", "obs_norm."))}
+# the keys of a checkpoint, so that scripts/export_policy.py, play.py and sim2sim.py read it as one
 torch.save({"algorithm": checkpoint["algorithm"], "config": checkpoint["config"], "counters": checkpoint["counters"],
-            "modules": keep}, "/tmp/speed_runs/td3_policy.pt")
+            "agent": {"modules": keep}}, "/tmp/speed_runs/td3_policy.pt")
 print("saved", sum(v.numel() for v in keep.values()), "numbers")
 PY
   # 4. ten minutes of PPO

@@ -16,9 +16,9 @@
 # Exit status 0: all finished; 3: still running (call again on the same machine). Run it from the
 # repository root with the wheels in .whl/ and the Menagerie stand-in in menagerie/
 # (scripts/gpu_host_env.sh). Overrides: MAXT (600), TD3_EVAL (2000 iterations), PPO_EVAL (90), PPO, COLD, BENCH_4096,
-# BENCH_4096_EXTRA, TD3_EXTRA, PPO_EXTRA (more flags).
+# BENCH_4096_EXTRA, BENCH_1024_LAST, TD3_EXTRA, PPO_EXTRA (more flags).
 STATE=/tmp/speed_runs; RUNS=runs/speed_runs
-export MAXT TD3_EVAL PPO_EVAL PPO COLD BENCH_4096 BENCH_4096_EXTRA TD3_EXTRA PPO_EXTRA
+export MAXT TD3_EVAL PPO_EVAL PPO COLD BENCH_4096 BENCH_4096_EXTRA BENCH_1024_LAST TD3_EXTRA PPO_EXTRA
 
 first_row_after() {  # seconds from $1 (epoch) until $2 has a data row; waits for pid $3
   while kill -0 "$3" 2>/dev/null; do
@@ -44,8 +44,9 @@ if [ "$1" = --drive ]; then
   # 2. the benchmark at 4096 envs (BENCH_4096_EXTRA: its fast_td3 flags), then 1024 with --profile
   [ "${BENCH_4096:-1}" = 1 ] && python3 scripts/benchmark.py --env T1JoystickFlatTerrain --num-envs 4096 \
     --out $STATE/bench_4096.json -- ${BENCH_4096_EXTRA:---buffer-size 2560} > $STATE/bench_4096.log 2>&1
-  python3 scripts/benchmark.py --env T1JoystickFlatTerrain --num-envs 1024 --profile \
-    --out $STATE/bench_1024.json > $STATE/bench_1024.log 2>&1
+  bench_1024() { python3 scripts/benchmark.py --env T1JoystickFlatTerrain --num-envs 1024 --profile \
+    --out $STATE/bench_1024.json > $STATE/bench_1024.log 2>&1; }
+  [ "${BENCH_1024_LAST:-0}" = 1 ] || bench_1024
   # 3. ten minutes of FastTD3, caches warm
   t0=$(( $(date +%s%N) / 1000000 ))
   python3 fast_td3.py $T1 --out $RUNS/td3 --max-wall-time-s "${MAXT:-600}" --eval-interval "${TD3_EVAL:-2000}" \
@@ -65,6 +66,7 @@ torch.save({"algorithm": checkpoint["algorithm"], "config": checkpoint["config"]
             "agent": {"modules": keep}}, "/tmp/speed_runs/td3_policy.pt")
 print("saved", sum(v.numel() for v in keep.values()), "numbers")
 PY
+  [ "${BENCH_1024_LAST:-0}" = 1 ] && bench_1024  # BENCH_1024_LAST=1: after the TD3 run, not before it
   # 4. ten minutes of PPO
   if [ "${PPO:-1}" = 1 ]; then
     python3 ppo_baseline.py --env T1JoystickFlat --out $RUNS/ppo --max-wall-time-s "${MAXT:-600}" \

@@ -28,6 +28,24 @@ first_row_after() {  # seconds from $1 (epoch) until $2 has a data row; waits fo
   echo "none"
 }
 
+# The newest checkpoint's actor and observation normaliser alone, as /tmp/speed_runs/td3_policy.pt
+# (a few MB: whole checkpoints are too big to bring back), with a checkpoint's keys so that
+# scripts/export_policy.py, play.py and sim2sim.py read it as one. Called by the driver when the
+# TD3 run ends and by every poll, so that a machine taken back mid-run still leaves a policy.
+extract_policy() {
+  local newest; newest=$(ls -t $RUNS/td3*/checkpoints/*.pt 2>/dev/null | head -1)
+  [ -n "$newest" ] && [ "$newest" -nt $STATE/td3_policy.pt ] || return 0
+  python3 - "$newest" $STATE/td3_policy.$$.tmp <<'PY' >> $STATE/policy.log 2>&1
+import sys, torch
+checkpoint = torch.load(sys.argv[1], map_location="cpu", weights_only=False)
+keep = {k: v for k, v in checkpoint["agent"]["modules"].items() if k.startswith(("actor.", "obs_norm."))}
+torch.save({"algorithm": checkpoint["algorithm"], "config": checkpoint["config"], "counters": checkpoint["counters"],
+            "agent": {"modules": keep}}, sys.argv[2])
+print(sys.argv[1], "->", sum(v.numel() for v in keep.values()), "numbers")
+PY
+  mv $STATE/td3_policy.$$.tmp $STATE/td3_policy.pt 2>/dev/null
+}
+
 if [ "$1" = --drive ]; then
   source scripts/gpu_host_env.sh || { echo "setup failed" > $STATE/done; exit 1; }
   T1="--env T1JoystickFlat --save-buffer never"
@@ -54,18 +72,7 @@ if [ "$1" = --drive ]; then
   echo "warm_first_row_ms $(first_row_after $t0 $RUNS/td3/metrics.csv $!)" >> $STATE/startup.txt
   wait $! || python3 fast_td3.py $T1 --out $RUNS/td3_serial --no-overlap --max-wall-time-s "${MAXT:-600}" \
     --eval-interval "${TD3_EVAL:-2000}" --log-interval 250 --save-interval 2000 $TD3_EXTRA > $STATE/td3_serial.log 2>&1
-  # the trained actor and its observation normaliser alone (a few MB: whole checkpoints are too big
-  # to bring back), for export and sim-to-sim checks elsewhere
-  python3 - $RUNS/td3*/checkpoints/final.pt <<'PY' > $STATE/policy.log 2>&1
-import sys, torch
-checkpoint = torch.load(sys.argv[-1], map_location="cpu", weights_only=False)
-modules = checkpoint["agent"]["modules"]
-keep = {k: v for k, v in modules.items() if k.startswith(("actor.", "obs_norm."))}
-# the keys of a checkpoint, so that scripts/export_policy.py, play.py and sim2sim.py read it as one
-torch.save({"algorithm": checkpoint["algorithm"], "config": checkpoint["config"], "counters": checkpoint["counters"],
-            "agent": {"modules": keep}}, "/tmp/speed_runs/td3_policy.pt")
-print("saved", sum(v.numel() for v in keep.values()), "numbers")
-PY
+  extract_policy
   [ "${BENCH_1024_LAST:-0}" = 1 ] && bench_1024  # BENCH_1024_LAST=1: after the TD3 run, not before it
   # 4. ten minutes of PPO
   if [ "${PPO:-1}" = 1 ]; then
@@ -87,6 +94,7 @@ if [ ! -f $STATE/started ]; then
   disown -a
 fi
 while :; do
+  extract_policy
   for file in startup.txt bench_1024.json bench_4096.json td3_policy.pt; do [ -f $STATE/$file ] && cp $STATE/$file "$OUT/"; done
   for name in td3 td3_serial ppo; do [ -f $RUNS/$name/metrics.csv ] && cp $RUNS/$name/metrics.csv "$OUT/${name}_metrics.csv"; done
   for log in $STATE/*.log; do tail -c 20000 "$log" > "${log%.log}.tail"; done

@@ -16,9 +16,10 @@
 # Exit status 0: all finished; 3: still running (call again on the same machine). Run it from the
 # repository root with the wheels in .whl/ and the Menagerie stand-in in menagerie/
 # (scripts/gpu_host_env.sh). Overrides: MAXT (600), TD3_EVAL (2000 iterations), PPO_EVAL (90), PPO, COLD, BENCH_4096,
-# BENCH_4096_EXTRA, BENCH_1024_LAST, TD3_EXTRA, PPO_EXTRA (more flags).
+# BENCH_4096_EXTRA, BENCH_1024_LAST, TD3_EXTRA, PPO_EXTRA (more flags). TD3=0: only the cold start,
+# the 1024- and 4096-env benchmarks and then the warm start (the same probe again).
 STATE=/tmp/speed_runs; RUNS=runs/speed_runs
-export MAXT TD3_EVAL PPO_EVAL PPO COLD BENCH_4096 BENCH_4096_EXTRA BENCH_1024_LAST TD3_EXTRA PPO_EXTRA
+export MAXT TD3 TD3_EVAL PPO_EVAL PPO COLD BENCH_4096 BENCH_4096_EXTRA BENCH_1024_LAST TD3_EXTRA PPO_EXTRA
 
 first_row_after() {  # seconds from $1 (epoch) until $2 has a data row; waits for pid $3
   while kill -0 "$3" 2>/dev/null; do
@@ -49,21 +50,27 @@ PY
 if [ "$1" = --drive ]; then
   source scripts/gpu_host_env.sh || { echo "setup failed" > $STATE/done; exit 1; }
   T1="--env T1JoystickFlat --save-buffer never"
-  # 1. cold start, with the TD3 run's flags, into the (empty) caches of a fresh machine, so that
-  #    they are warm for everything after it (COLD=0 skips it)
-  [ "${COLD:-1}" = 1 ] && {
-  t0=$(( $(date +%s%N) / 1000000 ))
-  python3 fast_td3.py $T1 --out $RUNS/cold --max-wall-time-s 400 --eval-interval 0 \
-    --log-interval 20 --save-interval 0 $TD3_EXTRA > $STATE/cold.log 2>&1 &
-  pid=$!
-  echo "cold_first_row_ms $(first_row_after $t0 $RUNS/cold/metrics.csv $pid)" >> $STATE/startup.txt
-  kill -TERM $pid 2>/dev/null; wait  # the figure is taken: no final evaluation
+  startup_probe() {  # $1: cold or warm; fast_td3.py with the TD3 run's flags until its first row
+    local t0=$(( $(date +%s%N) / 1000000 ))
+    python3 fast_td3.py $T1 --out $RUNS/$1 --max-wall-time-s 400 --eval-interval 0 \
+      --log-interval 20 --save-interval 0 $TD3_EXTRA > $STATE/$1.log 2>&1 &
+    local pid=$!
+    echo "$1_first_row_ms $(first_row_after $t0 $RUNS/$1/metrics.csv $pid)" >> $STATE/startup.txt
+    kill -TERM $pid 2>/dev/null; wait  # the figure is taken: no final evaluation
   }
-  # 2. the benchmark at 4096 envs (BENCH_4096_EXTRA: its fast_td3 flags), then 1024 with --profile
-  [ "${BENCH_4096:-1}" = 1 ] && python3 scripts/benchmark.py --env T1JoystickFlatTerrain --num-envs 4096 \
-    --out $STATE/bench_4096.json -- ${BENCH_4096_EXTRA:---buffer-size 2560} > $STATE/bench_4096.log 2>&1
   bench_1024() { python3 scripts/benchmark.py --env T1JoystickFlatTerrain --num-envs 1024 --profile \
     --out $STATE/bench_1024.json > $STATE/bench_1024.log 2>&1; }
+  bench_4096() { [ "${BENCH_4096:-1}" = 1 ] && python3 scripts/benchmark.py --env T1JoystickFlatTerrain \
+    --num-envs 4096 --out $STATE/bench_4096.json -- ${BENCH_4096_EXTRA:---buffer-size 2560} > $STATE/bench_4096.log 2>&1; }
+  # 1. cold start on a fresh machine, whose compilation caches are empty: it fills them for the steps
+  #    below (COLD=0 skips it)
+  [ "${COLD:-1}" = 1 ] && startup_probe cold
+  # 2. the benchmarks
+  if [ "${TD3:-1}" = 0 ]; then  # TD3=0: the benchmarks and the warm start only
+    bench_1024; bench_4096; startup_probe warm
+    echo finished > $STATE/done; exit 0
+  fi
+  bench_4096
   [ "${BENCH_1024_LAST:-0}" = 1 ] || bench_1024
   # 3. ten minutes of FastTD3, caches warm
   t0=$(( $(date +%s%N) / 1000000 ))

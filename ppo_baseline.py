@@ -866,13 +866,19 @@ class Run:
                 self.logger.log(self.row)
         return self
 
-    def __exit__(self, error_type, *_) -> None:
-        try:
-            if error_type is None:
-                name = f"step_{self.counters['env_steps']}.pt" if self.stop else "final.pt"
+    def __exit__(self, error_type, error, _) -> None:
+        from envs import EnvWorkerDied
+
+        try:  # a dead env worker stops the run as a stop signal does (the training state is intact)
+            died = error_type is not None and issubclass(error_type, EnvWorkerDied)
+            if error_type is None or died:
+                name = f"step_{self.counters['env_steps']}.pt" if self.stop or died else "final.pt"
                 # ended by --max-wall-time-s, a run is likely to go on under a larger budget: it keeps its buffer
-                self.checkpoint(name, on_stop=bool(self.stop) or self.counters["env_steps"] < self.total_steps)
-                if self.stop:  # (tqdm.write: on a line of its own, not after the progress bar)
+                self.checkpoint(name, on_stop=bool(self.stop) or died or self.counters["env_steps"] < self.total_steps)
+                if died:  # main() exits with its message, which ends with the command that goes on
+                    error.args = (f"{error}; the run stopped with a checkpoint: continue with python {SCRIPT} "
+                                  f"--resume {self.dir / 'checkpoints' / name}",)
+                elif self.stop:  # (tqdm.write: on a line of its own, not after the progress bar)
                     tqdm.write(f"stopped by {signal.Signals(self.stop[0]).name}; continue with --resume "
                                f"{self.dir / 'checkpoints' / name}")
                 for closable in (self.bar, self.logger, self.envs, self.eval_envs):
@@ -1029,7 +1035,7 @@ def main(argv: list[str] | None = None) -> dict:
     """Trains as the command line says; returns the last metrics row."""
     try:
         return train(*parse_args(argv))
-    except (ConfigError, EnvError) as error:  # train() raises EnvError only while building envs
+    except (ConfigError, EnvError) as error:  # EnvError: building envs; EnvWorkerDied: a dead worker, checkpointed
         sys.exit(f"{SCRIPT}: error: {error}")
     except KeyboardInterrupt:  # Ctrl-C outside the training loop (env start-up, compiles), which catches its own
         print(f"\n{SCRIPT}: interrupted outside the training loop; checkpoints written so far are kept",

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import os
+import signal
 from typing import Any
 
 import torch
@@ -27,12 +28,51 @@ import torch
 from envs.base import VecEnv
 from envs.options import EnvOptions
 
-__all__ = ["EnvError", "VecEnv", "auto_num_workers", "check_env_options", "make_env", "resolve_env",
+__all__ = ["EnvError", "EnvWorkerDied", "VecEnv", "auto_num_workers", "check_env_options", "make_env", "resolve_env",
            "resolve_num_workers", "user_cache_dir"]
 
 
 class EnvError(ValueError):
     """A task name or env option that cannot be honoured; the message says how to fix it."""
+
+
+def _how_it_died(exitcode: int) -> str:
+    if exitcode < 0:
+        try:
+            name = signal.Signals(-exitcode).name
+        except ValueError:
+            name = f"signal {-exitcode}"
+        reason = {signal.SIGKILL: ": the kernel's out-of-memory killer sends it (see `dmesg`), as does kill -9",
+                  signal.SIGSEGV: ": a segmentation fault, in the simulator or another extension"}.get(-exitcode, "")
+        return f"was killed by {name} (signal {-exitcode}){reason}"
+    if exitcode == 0:
+        return "exited (status 0) without being asked to"
+    return f"exited with status {exitcode} (a Python error in it prints its traceback above)"
+
+
+class EnvWorkerDied(EnvError):
+    """A worker process of a CPU vector env died mid-run (a crash in MuJoCo, the out-of-memory killer, ...). The envs
+    it stepped are gone with their state; the training state is not, so the algorithm scripts stop as they do for a
+    stop signal: a checkpoint and replay buffer, then this message with the ``--resume`` command.
+
+    ``worker`` is the index of the worker (of ``num_workers``), ``pid`` its process id, ``envs`` the indices of the
+    vector env's envs it stepped, ``exitcode`` what multiprocessing reports (-N: killed by signal N; None: not
+    exited)."""
+
+    def __init__(self, env_id: str, worker: int | None, num_workers: int, pid: int | None, envs: range,
+                 num_envs: int, exitcode: int | None, also_died: tuple[int, ...] = ()):
+        """``worker`` None: a pipe broke and no worker had exited (then ``envs`` is all of them); ``also_died``: the
+        indices of other workers found dead with it."""
+        self.env_id, self.worker, self.num_workers, self.pid = env_id, worker, num_workers, pid
+        self.envs, self.num_envs, self.exitcode, self.also_died = envs, num_envs, exitcode, also_died
+        if worker is None:
+            who = f"a pipe to one of the {num_workers} env workers broke, yet none has exited"
+        else:
+            held = f"env {envs[0]}" if len(envs) == 1 else f"envs {envs[0]}-{envs[-1]}"
+            who = (f"env worker {worker} of {num_workers} (pid {pid}), which stepped {held} of {num_envs}, "
+                   f"{_how_it_died(exitcode)}")
+        also = f" (workers {', '.join(map(str, also_died))} died too)" if also_died else ""
+        super().__init__(f"{env_id}: {who}{also}; the envs cannot go on without their state")
 
 
 def user_cache_dir(kind: str) -> str:

@@ -15,11 +15,17 @@ Non-finite steps (:mod:`envs.base`) are caught where every CPU suite's env is bu
 :func:`_make_single`: :class:`_EndNonFinite` wraps each env in its worker, ends a broken step as a
 termination with reward 0, so that SB3 resets it like any other, and flags it for
 :meth:`GymVecEnv.step`, which gives it its reset observation as the final one and counts it.
+
+A worker process that dies (a crash in MuJoCo, the out-of-memory killer) ends the vector env: its next call raises
+:class:`envs.EnvWorkerDied`, naming the worker, its pid, its envs and how it died, with the other workers ended
+(:meth:`GymVecEnv._workers` says why it is not restarted).
 """
 
 from __future__ import annotations
 
 import atexit
+import contextlib
+import multiprocessing.connection
 import signal
 import weakref
 from collections.abc import Callable, Sequence
@@ -30,7 +36,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-from envs import EnvError, resolve_num_workers
+from envs import EnvError, EnvWorkerDied, resolve_num_workers
 from envs.base import EpisodeTracker, VecEnv
 
 
@@ -236,6 +242,18 @@ def _make_group(member_fns: list[Callable[[], gym.Env]], first_seed: int) -> Cal
 _open_worker_envs: weakref.WeakSet[SubprocVecEnv] = weakref.WeakSet()
 
 
+def _kill_workers(venv: SubprocVecEnv) -> None:
+    """Ends the workers without asking them (SIGKILL: they ignore SIGTERM), for a venv with a dead worker."""
+    _open_worker_envs.discard(venv)
+    for process in venv.processes:
+        if process.exitcode is None:
+            process.kill()
+        process.join()
+    for remote in venv.remotes:
+        remote.close()
+    venv.waiting, venv.closed = False, True
+
+
 def _shut_down(venv: SubprocVecEnv) -> None:
     """Closes the workers; where one has died (SubprocVecEnv.close then raises on its pipe before it
     reaches the others), kills the rest."""
@@ -243,10 +261,7 @@ def _shut_down(venv: SubprocVecEnv) -> None:
     try:
         venv.close()
     except (EOFError, OSError):
-        for process in venv.processes:
-            process.kill()
-            process.join()
-        venv.closed = True
+        _kill_workers(venv)
 
 
 def _shut_down_open_worker_envs() -> None:
@@ -259,6 +274,29 @@ def _close_at_exit(venv: SubprocVecEnv) -> None:
     # (re-)registered after multiprocessing's exit handler (imported by now), so it runs before it
     atexit.unregister(_shut_down_open_worker_envs)
     atexit.register(_shut_down_open_worker_envs)
+
+
+# A worker's end of its pipe closes only as the worker exits, so once a pipe has broken its exit status comes at once;
+# this bounds the wait for it all the same
+_EXIT_WAIT_S = 60.0
+
+
+def _worker_death(venv: SubprocVecEnv, env_id: str, num_envs: int) -> dict:
+    """After a pipe to ``venv``'s workers broke: EnvWorkerDied's arguments for the worker that died (the first, where
+    several did); every worker is ended."""
+    processes = venv.processes
+    multiprocessing.connection.wait([process.sentinel for process in processes], timeout=_EXIT_WAIT_S)
+    dead = [i for i, process in enumerate(processes) if process.exitcode is not None]
+    k = num_envs // len(processes)
+    death = {"env_id": env_id, "num_workers": len(processes), "num_envs": num_envs}
+    if dead:
+        first = processes[dead[0]]
+        death |= {"worker": dead[0], "pid": first.pid, "envs": range(dead[0] * k, (dead[0] + 1) * k),
+                  "exitcode": first.exitcode, "also_died": tuple(dead[1:])}
+    else:
+        death |= {"worker": None, "pid": None, "envs": range(num_envs), "exitcode": None}
+    _kill_workers(venv)
+    return death
 
 
 class GymVecEnv(VecEnv):
@@ -304,12 +342,37 @@ class GymVecEnv(VecEnv):
         self.max_episode_length = int(spec.max_episode_steps) if spec and spec.max_episode_steps else 0
         self.episodes = EpisodeTracker(num_envs, self.device)
         self.nonfinite_resets = 0  # envs reset for a non-finite step since the env was built
+        self.env_id = env_id
+        self.death: dict | None = None  # EnvWorkerDied's arguments, once a worker has died
+
+    @contextlib.contextmanager
+    def _workers(self):
+        """Around each call into the worker processes: a worker that died (a crash in MuJoCo, the out-of-memory
+        killer) breaks its pipe, which SubprocVecEnv reports as an EOFError or BrokenPipeError naming no worker;
+        this raises EnvWorkerDied instead, then and at every later call, with the other workers ended.
+
+        Not restarted: a new worker could not go on exactly where the dead one was. Its envs' simulator states,
+        their random generators and the step in flight died with it, and fresh envs would cut episodes short
+        (neither terminated nor truncated by the task) and feed the run data an unbroken run never sees; and the
+        cause (memory, a crash) is likely to strike again. The training state is intact, so the scripts stop as for
+        a stop signal, with a checkpoint that a --resume continues from (with fresh envs, as every resume has)."""
+        if self.death is not None:
+            raise EnvWorkerDied(**self.death)
+        try:
+            yield
+        except (EOFError, ConnectionError):
+            if not isinstance(self.envs, SubprocVecEnv):
+                raise
+            self.death = _worker_death(self.envs, self.env_id, self.num_envs)
+            raise EnvWorkerDied(**self.death) from None
 
     def _to_torch(self, array: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(np.asarray(array, dtype=np.float32), device=self.device)
 
     def reset(self) -> tuple[torch.Tensor, torch.Tensor]:
-        obs = self._to_torch(self.envs.reset().reshape(self.num_envs, self.num_obs))
+        with self._workers():
+            obs_np = self.envs.reset()
+        obs = self._to_torch(obs_np.reshape(self.num_envs, self.num_obs))
         self.episodes = EpisodeTracker(self.num_envs, self.device)
         return obs, obs
 
@@ -318,8 +381,9 @@ class GymVecEnv(VecEnv):
         unit = actions.detach().float().cpu().clamp(-1.0, 1.0)
         scaled = self.action_low + (unit + 1.0) * 0.5 * (self.action_high - self.action_low)
         if self.num_workers > 1:  # [workers, envs per worker, ...] in and out, in env order
-            obs_np, rewards_np, _, group_infos = self.envs.step(
-                scaled.numpy().reshape(self.num_workers, self.envs_per_worker, self.num_actions))
+            with self._workers():
+                obs_np, rewards_np, _, group_infos = self.envs.step(
+                    scaled.numpy().reshape(self.num_workers, self.envs_per_worker, self.num_actions))
             obs_np = obs_np.reshape(self.num_envs, self.num_obs)
             rewards_np = rewards_np.reshape(self.num_envs)
             dones_np = np.concatenate([info["member_dones"] for info in group_infos])
@@ -355,7 +419,8 @@ class GymVecEnv(VecEnv):
         return obs, rewards, dones, infos
 
     def render(self) -> np.ndarray:
-        frame = self.envs.env_method("frame_or_reason", indices=[0])[0]
+        with self._workers():
+            frame = self.envs.env_method("frame_or_reason", indices=[0])[0]
         if isinstance(frame, str):
             raise NotImplementedError(frame)
         if frame is None:

@@ -93,7 +93,8 @@ def resolve_env(name: str) -> tuple[str, str]:
     """Returns (canonical name, suite) or raises EnvError naming close matches."""
     from envs import humanoidbench, playground
 
-    # Cheapest look-ups first: importing MuJoCo Playground takes ~10 s (JAX and every task).
+    # Cheapest look-ups first. Playground names come from a list of them (playground.REGISTRY_TASKS) where it matches
+    # the installed version: importing MuJoCo Playground takes ~10 s (JAX and every task).
     gym_ids = _gymnasium_ids()
     if humanoidbench.is_humanoidbench_id(name):
         return name, "humanoidbench"

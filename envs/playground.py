@@ -30,6 +30,8 @@ inside the functions that need it.
 from __future__ import annotations
 
 import contextlib
+import importlib.metadata
+import importlib.util
 import os
 import weakref
 from collections.abc import Mapping
@@ -91,7 +93,39 @@ MENAGERIE_ROBOTS = (
 PHYSICS_IMPLS = ("jax", "warp")
 
 
+# MuJoCo Playground's task names (registry.ALL_ENVS) in the version below, so that a name is looked up without
+# importing Playground (JAX and every task, ~10 s): a misspelt --env is refused in a second or two.
+# tests/test_playground.py checks them against the installed registry; with another version installed, the
+# registry itself is asked.
+REGISTRY_VERSION = "0.2.0"
+REGISTRY_TASKS = (
+    "AcrobotSwingup", "AcrobotSwingupSparse", "BallInCup", "CartpoleBalance", "CartpoleBalanceSparse",
+    "CartpoleSwingup", "CartpoleSwingupSparse", "CheetahRun", "FingerSpin", "FingerTurnEasy", "FingerTurnHard",
+    "FishSwim", "HopperHop", "HopperStand", "HumanoidStand", "HumanoidWalk", "HumanoidRun", "PendulumSwingup",
+    "PointMass", "ReacherEasy", "ReacherHard", "SwimmerSwimmer6", "WalkerRun", "WalkerStand", "WalkerWalk",
+    "ApolloJoystickFlatTerrain", "BarkourJoystick", "BerkeleyHumanoidJoystickFlatTerrain",
+    "BerkeleyHumanoidJoystickRoughTerrain", "G1JoystickFlatTerrain", "G1JoystickRoughTerrain",
+    "Go1JoystickFlatTerrain", "Go1JoystickRoughTerrain", "Go1Getup", "Go1Handstand", "Go1Footstand",
+    "H1InplaceGaitTracking", "H1JoystickGaitTracking", "Op3Joystick", "SpotFlatTerrainJoystick", "SpotGetup",
+    "SpotJoystickGaitTracking", "T1JoystickFlatTerrain", "T1JoystickRoughTerrain", "AlohaHandOver",
+    "AlohaSinglePegInsertion", "PandaPickCube", "PandaPickCubeOrientation", "PandaPickCubeCartesian",
+    "PandaOpenCabinet", "PandaRobotiqPushCube", "LeapCubeReorient", "LeapCubeRotateZAxis", "AeroCubeRotateZAxis",
+)
+
+
+def _installed_version() -> str | None:
+    """The installed Playground's version, read from its metadata without importing it (None: not installed)."""
+    if importlib.util.find_spec("mujoco_playground") is None:
+        return None
+    try:
+        return importlib.metadata.version("playground")
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
 def known_names() -> list[str]:
+    if _installed_version() == REGISTRY_VERSION:
+        return list(REGISTRY_TASKS) + list(ALIASES)
     try:
         from mujoco_playground import registry
     except ImportError:

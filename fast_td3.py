@@ -508,9 +508,8 @@ def checks(args: Args, saved: dict | None) -> list[tuple[bool, str]]:
 
 
 # ===== Appendix: run plumbing, the same text in every algorithm script (tests/test_appendix.py) =====
-# Config layers from hparams.yaml, checks, checkpoints and replay buffers, the metrics logger, stop signals,
-# evaluation and main(). It reads what its script defines above it: ALGORITHM, Args, OTHER_SCRIPTS_PLAIN_KEYS,
-# FIXED_ON_RESUME, steps_per_iteration() and checks().
+# Config layers, checks, checkpoints, metrics, stop signals, evaluation and main(). It reads from the script above:
+# ALGORITHM, Args, OTHER_SCRIPTS_PLAIN_KEYS, FIXED_ON_RESUME, steps_per_iteration() and checks().
 
 SCRIPT = os.path.basename(__file__)
 TAG = SCRIPT.removesuffix(".py")  # the "algorithm" tag of this script's checkpoints names the script
@@ -533,8 +532,7 @@ class NothingToTrain(ConfigError):
 
 
 def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
-    """hparams.yaml's defaults -> suites.<suite> -> tasks.<env_name>; in each, the plain keys, then this script's
-    section (the mapping under ALGORITHM)."""
+    """hparams.yaml's defaults -> suites.<suite> -> tasks.<env_name>; in each, the plain keys, then this script's."""
     path = path or HPARAMS_PATH
     try:
         spec = yaml.safe_load(path.read_text())
@@ -550,61 +548,70 @@ def load_layers(env_name: str, suite: str, path: Path | None = None) -> dict:
 
     spec, fields, config = mapping(spec, "the file"), {field.name for field in dataclasses.fields(Args)}, {}
     suites, tasks = mapping(spec.get("suites"), "suites"), mapping(spec.get("tasks"), "tasks")
-    sections = {*spec.get("sections", ()), ALGORITHM}  # the scripts' names, listed in the file
     for where, layer in [("defaults", spec.get("defaults")), (f"suites.{suite}", suites.get(suite)),
                          (f"tasks.{env_name}", tasks.get(env_name))]:
         layer = mapping(layer, where)
-        # a plain key is every script's (but OTHER_SCRIPTS_PLAIN_KEYS): one this script does not read is a typo
-        plain = {key: value for key, value in layer.items() if key not in sections}
+        # a key that names no script (sections:) is every script's: one this script does not read is a typo
+        plain = {key: value for key, value in layer.items() if key not in {*spec.get("sections", ()), ALGORITHM}}
         if unknown := sorted(set(plain) - fields - OTHER_SCRIPTS_PLAIN_KEYS):
             raise ConfigError(f"{path.name}: {where} has keys {unknown} that {SCRIPT} does not read; fix their "
                               "spelling, or move a key of one script into that script's section")
-        section = mapping(layer.get(ALGORITHM), f"{where}.{ALGORITHM}")
-        if unknown := sorted(set(section) - fields):
+        if unknown := sorted(set(section := mapping(layer.get(ALGORITHM), f"{where}.{ALGORITHM}")) - fields):
             raise ConfigError(f"{path.name}: {where}.{ALGORITHM} has unknown keys {unknown}; remove them")
         config.update({key: value for key, value in plain.items() if key in fields}, **section)
     return config
 
 
-def type_ok(value, hint) -> bool:
-    origin, params = typing.get_origin(hint), typing.get_args(hint)
-    if origin in (typing.Union, types.UnionType):
-        return any(type_ok(value, param) for param in params)
-    if origin is Literal:
-        return value in params
-    if origin is tuple:
-        return isinstance(value, (list, tuple)) and all(type_ok(item, params[0]) for item in value)
-    if hint is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    return isinstance(value, hint) and not (hint is int and isinstance(value, bool))
-
-
 def check_types(config: dict, source: str) -> dict:
-    """``config`` with its lists as tuples; ConfigError for a key that is unknown, missing or of the wrong type."""
+    """``config``, lists as tuples; ConfigError for a key unknown, missing or mistyped (tyro checks the CLI's)."""
+
+    def fits(value, hint) -> bool:  # a list for a tuple; a bool only where a bool goes (isinstance takes it for an int)
+        origin, params = typing.get_origin(hint), typing.get_args(hint)
+        if origin is Literal or origin is types.UnionType:
+            return value in params if origin is Literal else any(fits(value, param) for param in params)
+        if origin is tuple:
+            return isinstance(value, (list, tuple)) and all(fits(item, params[0]) for item in value)
+        return isinstance(value, (int, float) if hint is float else hint) and (hint is bool) == isinstance(value, bool)
+
     hints = typing.get_type_hints(Args)
     for key, value in config.items():
         if key not in hints:
             raise ConfigError(f"{source}: unknown key {key!r}; remove it")
-        if not type_ok(value, hints[key]):
+        if not fits(value, hints[key]):
             # PyYAML reads YAML 1.1, where a float with an exponent needs a dot and a signed exponent
             as_text = isinstance(value, str) and re.fullmatch(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+", value)
             fix = "; YAML reads 3e-4 or 1.0e3 as text: write 3.0e-4 or 1.0e+3" if as_text else ""
             raise ConfigError(f"{source}: {key} must be {hints[key]}, got {value!r}{fix}")
-        if typing.get_origin(hints[key]) is tuple:
-            config[key] = tuple(value)
-    fields = dataclasses.fields(Args)
-    if missing := [f.name for f in fields if f.name not in config and f.default is dataclasses.MISSING]:
+        config[key] = tuple(value) if isinstance(value, list) else value
+    required = [field.name for field in dataclasses.fields(Args) if field.default is dataclasses.MISSING]
+    if missing := [key for key in required if key not in config]:
         raise ConfigError(f"{source}: no value for {missing}; add them to hparams.yaml")
     return config
 
 
 def validate(args: Args, saved: dict | None) -> None:
     """Stops an impossible value, with its fix, before anything is written (``saved``: a resumed run's config)."""
-    for field in dataclasses.fields(args):  # NaN passes every comparison that it is not the first operand of
-        value = getattr(args, field.name)
+    for name, value in vars(args).items():  # NaN passes every comparison that it is not the first operand of
         if isinstance(value, float) and not math.isfinite(value) and not (
-                value == math.inf and field.name in ("max_wall_time_s", "max_grad_norm")):  # inf: no limit
-            raise ConfigError(f"--{field.name.replace('_', '-')} must be a finite number, got {value}")
+                value == math.inf and name in ("max_wall_time_s", "max_grad_norm")):  # inf: no limit
+            raise ConfigError(f"--{name.replace('_', '-')} must be a finite number, got {value}")
+    # A resume continues in its checkpoint's run: <run>/checkpoints/<file>.pt, as given (a linked checkpoints/ is the
+    # linking run's), beside <run>/config.yaml (every run writes one as it starts); no run writes into another's.
+    resumed = Path(os.path.abspath(args.resume or "."))
+    in_checkpoints = bool(args.resume) and resumed.parent.name == "checkpoints"
+    in_run_dir = in_checkpoints and (resumed.parent.parent / "config.yaml").is_file()
+    out = Path(args.out or ".")
+    nearest = next(path for path in (out.absolute(), *out.absolute().parents) if path.exists())
+    own = bool(args.resume) and out.resolve() == resumed.parent.parent.resolve()
+    holds_run = bool(args.out) and not (own and in_run_dir) and (
+        (out / "metrics.csv").exists() or any((out / "checkpoints").glob("*.pt")))
+    writer = TAG  # of the run there, from its checkpoints' tag
+    for path in sorted((out / "checkpoints").glob("*.pt")) if holds_run else ():
+        with contextlib.suppress(Exception):  # a checkpoint being written, or no checkpoint at all
+            writer = torch.load(path, map_location="cpu", weights_only=False, mmap=True)["algorithm"]
+            break
+    where = ("is in a checkpoints/ folder without a config.yaml beside it (every run writes one as it starts)"
+             if in_checkpoints else "is not in a run directory's checkpoints/ folder (beside its config.yaml)")
     for ok, message in [
         (0 <= args.seed < 2**32, f"--seed must be in [0, 2**32), got {args.seed}"),
         (args.num_envs > 0, f"--num-envs must be positive, got {args.num_envs}"),
@@ -620,91 +627,57 @@ def validate(args: Args, saved: dict | None) -> None:
          "--device cuda was asked for but torch sees no CUDA device; use --device cpu"),
         (not args.wandb_project or importlib.util.find_spec("wandb") is not None,
          "--wandb-project needs wandb, which is not installed: pip install -e '.[wandb]'"),
+        (in_run_dir or args.out or not args.resume,
+         f"{args.resume} {where}, so there is no run to continue; pass --out DIR for the resumed run"),
+        (not args.out or nearest.is_dir() and os.access(nearest, os.W_OK | os.X_OK),
+         f"--out {args.out} cannot be created: {nearest} is not a writable directory; pass another --out"),
+        (not (holds_run and own and in_checkpoints),  # continuing it is what was asked
+         f"--out {args.out} holds {args.resume}'s run but no config.yaml, so it cannot be told from another run's "
+         f"folder; put back {out / 'config.yaml'} (the resumed run rewrites it) to continue there, or pass a new "
+         "--out"),
+        (not holds_run, f"--out {args.out} already holds a run; continue it with "
+         f"{'' if writer == TAG else f'python {writer}.py '}--resume {out / 'checkpoints'}/<checkpoint>.pt, or pass a "
+         "new --out"),
     ]:
         if not ok:
             raise ConfigError(message)
     check_env_options(args.env, num_envs=args.num_envs, **env_options_of(args))
-    # A resume continues in its checkpoint's run directory (<run>/checkpoints/<file>.pt beside <run>/config.yaml,
-    # which every run writes as it starts) unless --out names another; no run writes into another run's.
-    in_checkpoints = bool(args.resume) and Path(os.path.abspath(args.resume)).parent.name == "checkpoints"
-    in_run_dir = in_checkpoints and (run_dir_of(args.resume) / "config.yaml").is_file()
-    if args.resume and not in_run_dir and not args.out:
-        where = ("is in a checkpoints/ folder without a config.yaml beside it (every run writes one as it starts)"
-                 if in_checkpoints else "is not in a run directory's checkpoints/ folder (beside its config.yaml)")
-        raise ConfigError(f"{args.resume} {where}, so there is no run to continue; pass --out DIR for the resumed run")
-    if args.out:
-        out = Path(args.out)
-        nearest = next(path for path in (out.absolute(), *out.absolute().parents) if path.exists())
-        if not (nearest.is_dir() and os.access(nearest, os.W_OK | os.X_OK)):
-            raise ConfigError(f"--out {args.out} cannot be created: {nearest} is not a writable directory; "
-                              "pass another --out")
-        own = bool(args.resume) and out.resolve() == run_dir_of(args.resume)
-        if not (own and in_run_dir) and ((out / "metrics.csv").exists() or any((out / "checkpoints").glob("*.pt"))):
-            if own and in_checkpoints:  # continuing it is what was asked
-                raise ConfigError(f"--out {args.out} holds {args.resume}'s run but no config.yaml, so it cannot be "
-                                  f"told from another run's folder; put back {out / 'config.yaml'} (the resumed run "
-                                  "rewrites it) to continue there, or pass a new --out")
-            writer = checkpoint_writer(out)
-            command = "" if writer in (None, SCRIPT) else f"python {writer} "
-            raise ConfigError(f"--out {args.out} already holds a run; continue it with {command}--resume "
-                              f"{out / 'checkpoints'}/<checkpoint>.pt, or pass a new --out")
-
-
-def run_dir_of(checkpoint_path: str | Path) -> Path:
-    """<run> of <run>/checkpoints/<file>.pt, read from the path as given: a linked checkpoints/ folder (or file)
-    belongs to the run that links it."""
-    return Path(os.path.abspath(checkpoint_path)).parent.parent.resolve()
-
-
-def checkpoint_writer(run_dir: Path) -> str | None:
-    """The script that wrote run_dir's checkpoints, from their tag (None: none is readable)."""
-    for path in sorted((run_dir / "checkpoints").glob("*.pt")):
-        with contextlib.suppress(Exception):  # a checkpoint being written, or no checkpoint at all
-            return torch.load(path, map_location="cpu", weights_only=False, mmap=True)["algorithm"] + ".py"
-    return None
 
 
 def load_checkpoint(path: str | Path) -> dict:
     """The checkpoint, with its replay buffer (mapped, not read) under "replay_buffer" where one lies beside it."""
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as error:  # unreadable, truncated or not a torch file
-        raise ConfigError(f"cannot read checkpoint {path}: {error}; pass a file written by {SCRIPT}") from None
+    except Exception:  # not a torch file, or one cut short: pickle's own words ("invalid load key") would puzzle
+        missing = "" if os.path.isfile(path) else " (there is no such file)"
+        raise ConfigError(f"{path} is not a readable {SCRIPT} checkpoint{missing}; pass a checkpoints/*.pt written by "
+                          f"{SCRIPT}") from None
     tag = checkpoint.get("algorithm") if isinstance(checkpoint, dict) else None
-    if tag != TAG and isinstance(tag, str):
-        raise ConfigError(f"{path} was written by {tag}.py, not {SCRIPT}; resume it with python {tag}.py --resume "
-                          f"{path}")
     if tag != TAG:
-        raise ConfigError(f"{path} is not a {SCRIPT} checkpoint; pass a file from <run>/checkpoints/")
+        raise ConfigError(f"{path} was written by {tag}.py, not {SCRIPT}; resume it with python {tag}.py --resume "
+                          f"{path}" if isinstance(tag, str) else
+                          f"{path} is not a {SCRIPT} checkpoint; pass a file from <run>/checkpoints/")
     # a file with the tag but not this layout (made or edited by hand) would fail after the envs have started
     broken = [key for key in ("config", "agent", "counters", "rng") if not isinstance(checkpoint.get(key), dict)]
-    if not broken and not isinstance(checkpoint["counters"].get(PROGRESS), int):
-        broken = [f"counters.{PROGRESS}"]
-    if broken:
-        raise ConfigError(f"{path} is not a complete {SCRIPT} checkpoint (no {', '.join(broken)}); "
-                          "pass a file from <run>/checkpoints/")
+    if broken or not isinstance(checkpoint["counters"].get(PROGRESS), int):
+        raise ConfigError(f"{path} is not a complete {SCRIPT} checkpoint (no "
+                          f"{', '.join(broken) or f'counters.{PROGRESS}'}); pass a file from <run>/checkpoints/")
     if (buffer_path := Path(path).with_suffix(".buffer")).exists():
-        try:
-            replay = torch.load(buffer_path, map_location="cpu", weights_only=True, mmap=True)
-        except Exception as error:
-            raise ConfigError(f"cannot read replay buffer {buffer_path}: {error}; "
-                              "delete it to resume with an empty buffer") from None
-        if not (isinstance(replay, dict) and replay.get("algorithm") == TAG):
+        with contextlib.suppress(Exception):  # cut short, it is no replay buffer either
+            checkpoint["replay_buffer"] = torch.load(buffer_path, map_location="cpu", weights_only=True, mmap=True)
+        if not (isinstance(replay := checkpoint.get("replay_buffer"), dict) and replay.get("algorithm") == TAG):
             raise ConfigError(f"{buffer_path} is not a {SCRIPT} replay buffer; delete it to resume with an empty "
                               "buffer")
-        checkpoint["replay_buffer"] = replay
     return checkpoint
 
 
 def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
-    """hparams.yaml's layers for --env (for --resume, the checkpoint's config over them), then the command line.
-    Returns the arguments and the loaded checkpoint (None for a new run)."""
+    """hparams.yaml's layers for --env (or under a checkpoint's config), then the command line: (args, checkpoint)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--env")
     pre.add_argument("--resume")
-    known, _ = pre.parse_known_args(argv)
-    checkpoint = None
+    known, checkpoint = pre.parse_known_args(argv)[0], None
     if known.resume:
         checkpoint = load_checkpoint(known.resume)
         saved = checkpoint["config"]  # fields newer than the checkpoint take hparams.yaml's values for its env
@@ -717,47 +690,44 @@ def parse_args(argv: list[str] | None = None) -> tuple[Args, dict | None]:
     else:
         raise ConfigError("pass --env NAME (for example --env T1JoystickRough) or --resume CHECKPOINT")
     args = tyro.cli(Args, args=argv, default=Args(**base), prog=SCRIPT, description=__doc__)
-    if known.env:
-        args.env = resolve_env(args.env)[0]
+    args.env = resolve_env(args.env)[0] if known.env else args.env
     for key in FIXED_ON_RESUME if checkpoint is not None else ():
         if getattr(args, key) != (value := base[key]):
             flag = f"--{key.replace('_', '-')}"  # the checkpoint's value as it would be typed
-            if isinstance(value, bool):
-                typed = flag if value else f"--no-{flag[2:]}"
-            else:
-                typed = f"{flag} {' '.join(map(str, value)) if isinstance(value, tuple) else value}"
+            typed = f"{flag} {' '.join(map(str, value)) if isinstance(value, tuple) else value}"
+            typed = (flag if value else f"--no-{flag[2:]}") if isinstance(value, bool) else typed
             raise ConfigError(f"{flag} cannot change on resume (the checkpoint has {typed}); start a new run instead")
     validate(args, base if checkpoint is not None else None)
     # final.pt's run is done and its final evaluation logged (a step_*.pt with the training done owes that evaluation)
     if checkpoint is not None and Path(args.resume).name == "final.pt":
         counters, per = checkpoint["counters"], steps_per_iteration(args)
-        iteration = counters["iteration"]
-        steps = iteration * per if PROGRESS == "iteration" else counters["env_steps"]
-        at = f"iteration {iteration} ({steps} env steps)" if PROGRESS == "iteration" else f"{steps} env steps"
+        steps = counters["iteration"] * per if PROGRESS == "iteration" else counters["env_steps"]
+        at = (f"{steps} env steps" if PROGRESS == "env_steps" else
+              f"iteration {counters['iteration']} ({steps} env steps)")
         if args.total_steps - steps < per:
             raise NothingToTrain(f"nothing to train: {args.resume} is at {at} and --total-steps is {args.total_steps}; "
                                  f"pass a --total-steps of at least {steps + per} (one more iteration) to continue",
                                  "--total-steps")
-        if args.max_wall_time_s and counters.get("wall_time_s", 0.0) >= args.max_wall_time_s:
+        if 0 < args.max_wall_time_s <= counters.get("wall_time_s", 0.0):
             raise NothingToTrain(f"nothing to train: {args.resume} has trained for {counters['wall_time_s']:.4g} s and "
                                  f"--max-wall-time-s is {args.max_wall_time_s:g}; pass a larger --max-wall-time-s "
                                  "(or 0: no limit) to continue", "--max-wall-time-s")
+    args.out = args.out or str(Path(os.path.abspath(args.resume)).parent.parent.resolve() if args.resume else
+                               Path("runs") / f"{args.env}__{ALGORITHM}__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}")
     return args, checkpoint
 
 
 def setup(args: Args) -> tuple:
-    """Seeds every generator, picks the device and builds the training envs and, apart (evaluating on the training
-    envs would cut their episodes), the evaluation envs. Returns (device, envs, eval_envs)."""
+    """Seeds the generators; (device, envs, eval_envs): evaluating on the training envs would cut their episodes."""
     device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    options = env_options_of(args)
-    envs = make_env(args.env, args.num_envs, args.seed, device, **options)
+    envs = make_env(args.env, args.num_envs, args.seed, device, **env_options_of(args))
     # --num-workers need not divide --num-eval-envs: the eval envs take the auto rule, capped by it
     workers = None if args.num_workers is None else auto_num_workers(args.num_eval_envs, args.num_workers)
     eval_envs = make_env(args.env, args.num_eval_envs, args.seed + 10_000, device, render=args.render_interval > 0,
-                         **{**options, "num_workers": workers})
+                         **{**env_options_of(args), "num_workers": workers})
     return device, envs, eval_envs
 
 
@@ -773,18 +743,17 @@ def speed_switches(args: Args, device: torch.device, agent, *functions) -> tuple
 
 
 class Run:
-    """train()'s loop plumbing: it restores a checkpoint (agent, generators, replay buffer), then owns the run
-    directory, the clock, evaluations, metrics rows and checkpoints. Within ``with run:`` SIGTERM (preemption,
-    `timeout`) and Ctrl-C end the iteration in flight, and the run then writes a checkpoint to resume from."""
+    """train()'s plumbing: restores a checkpoint, then owns the run directory, clock, evaluations, metrics rows and
+    checkpoints. Within ``with run:`` SIGTERM (preemption, `timeout`) and Ctrl-C end the iteration in flight."""
 
     def __init__(self, args: Args, checkpoint: dict | None, agent, envs, eval_envs, buffer=None, generators=None):
         self.args, self.agent, self.envs, self.eval_envs, self.buffer = args, agent, envs, eval_envs, buffer
-        self.generators, self.device, self.per_iteration = generators or {}, envs.device, steps_per_iteration(args)
+        self.generators, self.per_iteration = generators or {}, steps_per_iteration(args)
         self.counters = {"iteration": 0, "env_steps": 0, "updates": 0, "wall_time_s": 0.0}
         if checkpoint is not None:
             try:  # shapes and contents meet the agent only here (load_checkpoint checked the layout)
                 agent.load_full_state(checkpoint["agent"])
-                restore_rng(checkpoint["rng"], self.device, self.generators)
+                restore_rng(checkpoint["rng"], envs.device, self.generators)
             except torch.OutOfMemoryError:  # a RuntimeError too, but not a checkpoint that does not fit
                 raise
             except (KeyError, RuntimeError, TypeError, ValueError) as error:
@@ -804,39 +773,28 @@ class Run:
             self.counters["env_steps"] = self.counters["iteration"] * self.per_iteration
         start = self.counters["env_steps"]  # whole iterations from there, never past --total-steps
         self.total_steps = start + max(0, args.total_steps - start) // self.per_iteration * self.per_iteration
-        self.dir = Path(args.out) if args.out else run_dir_of(args.resume) if args.resume else (
-            Path("runs") / f"{args.env}__{ALGORITHM}__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}")
+        self.dir, self.progress = Path(args.out), start / self.total_steps  # progress: the fraction of it done
         (self.dir / "checkpoints").mkdir(parents=True, exist_ok=True)
         config = {key: list(v) if isinstance(v, tuple) else v for key, v in dataclasses.asdict(args).items()}
         (self.dir / "config.yaml").write_text(yaml.safe_dump(config))
         self.logger = MetricsLogger(self.dir, args, start if checkpoint is not None else None)
-        print(f"{ALGORITHM}: {args.env} on {self.device}, {args.num_envs} envs, {self.total_steps} env steps "
+        print(f"{ALGORITHM}: {args.env} on {envs.device}, {args.num_envs} envs, {self.total_steps} env steps "
               f"-> {self.dir}")
         self.bar = tqdm(total=self.total_steps, initial=start, unit="step", unit_scale=True, dynamic_ncols=True,
                         mininterval=1.0)
         self.stop: list[int] = []  # the stop signals received
-        self.done = start >= self.total_steps or self.budget_spent()
+        self.done = start >= self.total_steps or 0 < args.max_wall_time_s <= self.counters["wall_time_s"]
         # a stop during the final evaluation left a step_*.pt with the training done, owing that evaluation
         self.owes_evaluation = self.done and checkpoint is not None and Path(args.resume).name != "final.pt"
-        self.row, self.env_log, self.shown_eval = {}, {}, NAN
-        self.episodes = torch.zeros(3, device=self.device)  # return, length and count of the episodes since a row
-        self.interval_s, self.interval_iterations = 0.0, 0
+        self.row, self.env_log, self.shown_eval, self.interval_s, self.interval_iterations = {}, {}, NAN, 0.0, 0
+        self.episodes = torch.zeros(3, device=envs.device)  # return, length and count of the episodes since a row
         self.mark = time.perf_counter()  # the clock runs from here: the first reset (and compile) is training time
-
-    @property
-    def progress(self) -> float:
-        """The fraction of --total-steps done."""
-        return self.counters["env_steps"] / self.total_steps
 
     def going(self) -> bool:
         return not (self.done or self.stop)
 
-    def budget_spent(self) -> bool:
-        return bool(self.args.max_wall_time_s) and self.counters["wall_time_s"] >= self.args.max_wall_time_s
-
     def tick(self) -> None:
-        """Adds the time since the last tick to the clock; evaluations and checkpoint writes move the mark past
-        themselves, so wall_time_s and env_steps_per_s leave them out."""
+        # evaluations and checkpoint writes move the mark past them: wall_time_s and env_steps_per_s leave them out
         now = time.perf_counter()
         self.counters["wall_time_s"] += now - self.mark
         self.interval_s += now - self.mark
@@ -857,43 +815,38 @@ class Run:
         self.bar.update(self.per_iteration)
         self.interval_iterations += 1
         self.tick()
-        self.done = counters["env_steps"] >= self.total_steps or self.budget_spent()
+        self.progress = counters["env_steps"] / self.total_steps
+        self.done = counters["env_steps"] >= self.total_steps or 0 < args.max_wall_time_s <= counters["wall_time_s"]
         due = lambda interval: bool(interval) and counters["iteration"] % interval == 0
         if due(args.eval_interval) or due(args.log_interval) or self.done:
             returns, lengths, count = self.episodes.tolist()  # waits for the device: with evaluations, the only sync
             self.episodes.zero_()
             extra = {**metrics(), **{f"env/{key}": value.float().mean().item() for key, value in self.env_log.items()}}
             self.tick()
-            evaluated = due(args.eval_interval) or self.done
-            record = bool(args.render_interval) and (due(args.render_interval) or self.done)
-            eval_return, eval_length = self.evaluation(record) if evaluated else (NAN, NAN)
-            self.shown_eval = eval_return if evaluated else self.shown_eval  # the bar keeps it until the next
-            self.row = {"env_steps": counters["env_steps"], "iteration": counters["iteration"],
-                        "wall_time_s": counters["wall_time_s"],
-                        "env_steps_per_s": self.interval_iterations * self.per_iteration / max(self.interval_s, 1e-9),
-                        "iteration_s": self.interval_s / self.interval_iterations,
-                        "train_return": returns / count if count else NAN,
-                        "train_length": lengths / count if count else NAN,
-                        "eval_return": eval_return, "eval_length": eval_length, **extra}
-            self.logger.log(self.row)
-            self.bar.set_postfix(ret=f"{self.row['train_return']:.3g}", eval=f"{self.shown_eval:.3g}")
+            self.log({"env_steps_per_s": self.interval_iterations * self.per_iteration / max(self.interval_s, 1e-9),
+                      "iteration_s": self.interval_s / self.interval_iterations,
+                      "train_return": returns / count if count else NAN,
+                      "train_length": lengths / count if count else NAN,
+                      **(self.evaluation(due(args.render_interval) or self.done) if due(args.eval_interval) or self.done
+                         else {"eval_return": NAN, "eval_length": NAN}), **extra})
             self.interval_s, self.interval_iterations = 0.0, 0
         if due(args.save_interval) and not (self.done or self.stop):  # a stop's own checkpoint comes at the end
             self.checkpoint(f"step_{counters['env_steps']}.pt")
 
-    def evaluation(self, record: bool) -> tuple[float, float]:
-        """Mean eval return and length; NaN when a stop signal cut it short (a partial evaluation is none)."""
-        eval_return, eval_length, frames = evaluate(self.agent, self.eval_envs, record, self.stop)
-        if frames and not self.stop:
-            path = self.dir / f"eval_{self.counters['env_steps']}.mp4"
-            try:
-                import imageio.v2 as imageio
-
-                imageio.mimwrite(path, frames, fps=50, macro_block_size=1)
-            except Exception as error:  # no imageio or ffmpeg: a notice, not a crash
-                tqdm.write(f"video skipped: cannot write {path.name} ({error}); pip install 'imageio[ffmpeg]'")
+    def evaluation(self, record: bool) -> dict:
+        """The mean eval return and length, NaN when a stop signal cut it short; a video where ``record``."""
+        video = self.dir / f"eval_{self.counters['env_steps']}.mp4" if record and self.args.render_interval else None
+        eval_return, eval_length, _ = evaluate(self.agent, self.eval_envs, video, self.stop)
         self.mark = time.perf_counter()
-        return (NAN, NAN) if self.stop else (eval_return, eval_length)
+        if self.stop:  # a partial evaluation is none
+            eval_return = eval_length = NAN
+        self.shown_eval = eval_return  # the progress bar shows it until the next
+        return {"eval_return": eval_return, "eval_length": eval_length}
+
+    def log(self, row: dict) -> None:
+        self.row = {**{key: self.counters[key] for key in ("env_steps", "iteration", "wall_time_s")}, **row}
+        self.logger.log(self.row)
+        self.bar.set_postfix(ret=f"{self.row.get('train_return', NAN):.3g}", eval=f"{self.shown_eval:.3g}")
 
     def checkpoint(self, name: str, on_stop: bool = False) -> None:
         path = self.dir / "checkpoints" / name
@@ -907,12 +860,9 @@ class Run:
         self.previous = {sig: signal.signal(sig, lambda signum, frame: self.stop.append(signum))
                          for sig in (signal.SIGTERM, signal.SIGINT)}
         if self.owes_evaluation:  # logged here once, training no further (cut short again, it stays owed)
-            eval_return, eval_length = self.evaluation(bool(self.args.render_interval))
+            row = self.evaluation(True)
             if not self.stop:
-                self.row = {"env_steps": self.counters["env_steps"], "iteration": self.counters["iteration"],
-                            "wall_time_s": self.counters["wall_time_s"], "eval_return": eval_return,
-                            "eval_length": eval_length}
-                self.logger.log(self.row)
+                self.log(row)
         return self
 
     def __exit__(self, error_type, *_) -> None:
@@ -932,9 +882,8 @@ class Run:
 
 
 class MetricsLogger:
-    """Rows to metrics.csv (a column per key, in the order first logged), TensorBoard and wandb. The files are opened
-    at the first row, so that a run stopped while it starts leaves them as they were; a resumed run's first row drops
-    the rows logged past its checkpoint (``resume_env_steps``), whose training is done again."""
+    """Rows to metrics.csv (a column per key, in first-logged order), TensorBoard and wandb, opened at the first row (a
+    run stopped as it starts leaves them be), which drops the rows past a resumed checkpoint (``resume_env_steps``)."""
 
     def __init__(self, run_dir: Path, args: Args, resume_env_steps: int | None = None):
         self.path, self.resume_env_steps = run_dir / "metrics.csv", resume_env_steps
@@ -950,12 +899,11 @@ class MetricsLogger:
             if self.resume_env_steps is not None and self.path.exists():
                 with open(self.path, newline="") as f:
                     reader = csv.DictReader(f)
-                    self.rows, self.columns = list(reader), list(reader.fieldnames or [])
-                kept = [old for old in self.rows if float(old["env_steps"]) <= self.resume_env_steps]
-                if len(kept) < len(self.rows):
-                    tqdm.write(f"metrics.csv: dropped {len(self.rows) - len(kept)} rows logged after env step "
+                    old, self.columns = list(reader), list(reader.fieldnames or [])
+                self.rows = [line for line in old if float(line["env_steps"]) <= self.resume_env_steps]
+                if len(self.rows) < len(old):
+                    tqdm.write(f"metrics.csv: dropped {len(old) - len(self.rows)} rows logged after env step "
                                f"{self.resume_env_steps} (the checkpoint's); the resumed run logs them again")
-                self.rows = kept
             from torch.utils.tensorboard import SummaryWriter
 
             # purge_step hides the TensorBoard events past the checkpoint in the same way
@@ -963,15 +911,14 @@ class MetricsLogger:
             self.tensorboard = SummaryWriter(str(self.path.parent), purge_step=purge)
         self.rows.append(row)
         self.columns += [key for key in row if key not in self.columns]
-        if rewrite:  # whole or not at all, under the new header (earlier rows get blanks in a new column)
-            with open(self.path.with_suffix(".tmp"), "w", newline="") as f:
-                writer = csv.DictWriter(f, self.columns, restval="")
+        # under a new header, all rows (earlier ones get blanks in a new column), written aside and renamed
+        with open(self.path.with_suffix(".tmp") if rewrite else self.path, "w" if rewrite else "a", newline="") as f:
+            writer = csv.DictWriter(f, self.columns, restval="")
+            if rewrite:
                 writer.writeheader()
-                writer.writerows(self.rows)
+            writer.writerows(self.rows if rewrite else [row])
+        if rewrite:
             os.replace(self.path.with_suffix(".tmp"), self.path)
-        else:
-            with open(self.path, "a", newline="") as f:
-                csv.DictWriter(f, self.columns, restval="").writerow(row)
         for key, value in row.items():
             if key != "env_steps" and isinstance(value, (int, float)) and math.isfinite(value):
                 self.tensorboard.add_scalar(key, value, row["env_steps"])
@@ -986,8 +933,7 @@ class MetricsLogger:
 
 
 def save_checkpoint(path: Path, agent, args: Args, counters: dict, generators: dict | None = None) -> None:
-    """All a resume needs but the replay buffer (GiBs: save_replay_buffer) and per-env state (the envs restart),
-    written to a temporary file and renamed: a crash mid-write never leaves half a checkpoint."""
+    """All a resume needs but the replay buffer and per-env state, written aside and renamed (never half a file)."""
     state = {"algorithm": TAG, "config": dataclasses.asdict(args), "agent": agent.full_state(), "counters": counters,
              "rng": rng_state(next(agent.parameters()).device, generators)}
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -996,31 +942,26 @@ def save_checkpoint(path: Path, agent, args: Args, counters: dict, generators: d
 
 
 def save_replay_buffer(checkpoint_path: Path, buffer) -> None:
-    """<checkpoint>.buffer, written to a temporary file and renamed; older buffers (GiBs each) and writes cut short
-    are deleted."""
+    """<checkpoint>.buffer, written aside and renamed; older buffers (GiBs each) and writes cut short go."""
     path = checkpoint_path.with_suffix(".buffer")
     torch.save({"algorithm": TAG, **buffer.state_dict()}, path.with_suffix(".buffer.tmp"))
     os.replace(path.with_suffix(".buffer.tmp"), path)
-    for older in [*path.parent.glob("*.buffer"), *path.parent.glob("*.buffer.tmp")]:
-        if older != path:
-            older.unlink()
+    for older in {*path.parent.glob("*.buffer"), *path.parent.glob("*.buffer.tmp")} - {path}:
+        older.unlink()
 
 
 def load_optimizer(optimizer: torch.optim.Optimizer, state: dict, lr: float | None = None, **settings) -> None:
-    """Loads ``state`` but keeps this run's capturable/fused flags (a checkpoint moved between CPU and GPU carries
-    the other's, and they decide where Adam's step counters go) and ``settings`` (flags given with --resume take
-    effect); the learning rate, ``lr`` if given, becomes a tensor on this run's device."""
-    device = optimizer.param_groups[0]["lr"].device
-    own = {key: optimizer.param_groups[0][key] for key in ("capturable", "fused")}
-    optimizer.load_state_dict({**state, "param_groups": [{**group, **own, **settings}
-                                                         for group in state["param_groups"]]})
+    """``state`` but this run's capturable/fused flags (they place Adam's step counters: a checkpoint may come from
+    the other device) and ``settings`` (flags given with --resume); the lr (or ``lr``) as a tensor on this device."""
+    first = optimizer.param_groups[0]
+    own, device = {key: first[key] for key in ("capturable", "fused")}, first["lr"].device
+    optimizer.load_state_dict({**state, "param_groups": [{**old, **own, **settings} for old in state["param_groups"]]})
     for group in optimizer.param_groups:
         group["lr"] = torch.tensor(float(group["lr"]) if lr is None else lr, device=device)
 
 
 def rng_state(device: torch.device, generators: dict | None = None) -> dict:
-    """The global generators' states and those of ``generators``; of the GPUs', only the training device's (a run
-    saved on an 8-GPU node resumes on a 1-GPU one)."""
+    """The generators' states; of the GPUs', only the training device's (an 8-GPU node's run resumes on 1 GPU)."""
     return {"torch": torch.get_rng_state(), "cuda": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
             "numpy": np.random.get_state(), "python": random.getstate(),
             "generators": {name: generator.get_state() for name, generator in (generators or {}).items()}}
@@ -1037,8 +978,8 @@ def restore_rng(rng: dict, device: torch.device, generators: dict | None = None)
 
 
 def free_memory(device: torch.device) -> int | None:
-    """Bytes free on ``device``: the CUDA allocator's, or the host's MemAvailable (a container's own limit may be
-    lower); None where unknown. On the CPU a larger allocation fails with a traceback, or overcommits and is killed."""
+    """Bytes free on ``device``: CUDA's, or the host's MemAvailable (a container's own limit may be lower); None where
+    unknown. On the CPU a larger allocation fails with a traceback, or overcommits and is killed later."""
     if device.type == "cuda":
         return torch.cuda.mem_get_info(device)[0]
     with contextlib.suppress(OSError, ValueError, StopIteration), open("/proc/meminfo") as f:
@@ -1047,31 +988,33 @@ def free_memory(device: torch.device) -> int | None:
 
 
 @torch.no_grad()
-def evaluate(agent, eval_envs, record: bool, interrupt: list | None = None) -> tuple[float, float, list]:
-    """One episode of every eval env with the deterministic policy: the mean return and length and (``record``) eval
-    env 0's frames. A stop signal in ``interrupt`` ends it early, so that a preempted run checkpoints in its grace
-    period; envs without a time limit stop at 1000 steps, counted with their return and length so far."""
+def evaluate(agent, eval_envs, video: Path | None = None, interrupt: list | None = None) -> tuple[float, float, list]:
+    """One episode of every eval env with the deterministic policy: the mean return and length, and eval env 0's
+    frames (written to ``video``). A stop signal in ``interrupt`` ends it early, so that a preempted run checkpoints
+    in its grace period; envs without a time limit stop at 1000 steps, counted with their return and length so far."""
     obs, critic_obs = eval_envs.reset()
     finished = torch.zeros(eval_envs.num_envs, dtype=torch.bool, device=obs.device)
-    returns = torch.zeros(len(finished), device=obs.device)
-    lengths, frames = torch.zeros_like(returns), []
+    result, frames = torch.zeros(2, eval_envs.num_envs, device=obs.device), []  # returns and lengths
     for _ in range(eval_envs.max_episode_length or 1000):
-        if record:
+        if video:
             try:
                 frames.append(eval_envs.render())
             except NotImplementedError as reason:
                 tqdm.write(f"video skipped: {reason}")
-                record, frames = False, []
+                video, frames = None, []
         obs, _, dones, infos = eval_envs.step(agent.act(agent.normalize(obs, critic_obs)[0]))
-        critic_obs, ended = infos["critic_obs"], dones & ~finished
-        returns = torch.where(ended, infos["episode_return"], returns)
-        lengths = torch.where(ended, infos["episode_length"].float(), lengths)
-        finished |= dones
+        critic_obs, now = infos["critic_obs"], torch.stack([infos["episode_return"], infos["episode_length"].float()])
+        result, finished = torch.where(dones & ~finished, now, result), finished | dones
         if finished.all() or interrupt:
             break
-    returns = torch.where(finished, returns, infos["episode_return"])
-    lengths = torch.where(finished, lengths, infos["episode_length"].float())
-    return returns.mean().item(), lengths.mean().item(), frames
+    if frames and not interrupt:
+        try:
+            import imageio.v2 as imageio
+
+            imageio.mimwrite(video, frames, fps=50, macro_block_size=1)
+        except Exception as error:  # no imageio or ffmpeg: a notice, not a crash
+            tqdm.write(f"video skipped: cannot write {video.name} ({error}); pip install 'imageio[ffmpeg]'")
+    return *torch.where(finished, result, now).mean(1).tolist(), frames
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -408,8 +408,8 @@ def test_foreign_and_corrupt_checkpoints_are_refused_and_left_alone(tmp_path, ca
     bad = tmp_path / "final.pt"
     bad.write_bytes(b"not a checkpoint at all")
     text = run_bad(["--resume", str(bad)], capsys)
-    assert text.startswith(f"fast_sac.py: error: cannot read checkpoint {bad}:")
-    assert text.endswith("pass a file written by fast_sac.py")
+    assert text == (f"fast_sac.py: error: {bad} is not a readable fast_sac.py checkpoint; pass a checkpoints/*.pt "
+                    "written by fast_sac.py")
     assert bad.read_bytes() == b"not a checkpoint at all"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["final.pt"]
     td3 = tmp_path / "td3.pt"

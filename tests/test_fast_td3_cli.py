@@ -137,10 +137,22 @@ def test_corrupt_checkpoint_is_refused_and_left_alone(tmp_path, capsys):
     bad = tmp_path / "final.pt"
     bad.write_bytes(b"not a checkpoint at all")
     text = run_bad(["--resume", str(bad)], capsys)
-    assert text.startswith(f"fast_td3.py: error: cannot read checkpoint {bad}:")
-    assert text.endswith("pass a file written by fast_td3.py")
+    # pickle's own words ("invalid load key, 'n'") are no help: the file and what to pass instead
+    assert text == (f"fast_td3.py: error: {bad} is not a readable fast_td3.py checkpoint; pass a checkpoints/*.pt "
+                    "written by fast_td3.py")
     assert bad.read_bytes() == b"not a checkpoint at all"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["final.pt"]
+    notes, truncated = tmp_path / "notes.txt", tmp_path / "truncated.pt"
+    notes.write_text("lr 3e-4 looked best\n")
+    torch.save({"algorithm": "fast_td3", "config": {}}, truncated)
+    truncated.write_bytes(truncated.read_bytes()[:100])  # a copy cut short
+    for path in (notes, truncated):
+        assert run_bad(["--resume", str(path)], capsys) == (
+            f"fast_td3.py: error: {path} is not a readable fast_td3.py checkpoint; pass a checkpoints/*.pt written by "
+            "fast_td3.py")
+    assert run_bad(["--resume", str(tmp_path / "missing.pt")], capsys) == (
+        f"fast_td3.py: error: {tmp_path / 'missing.pt'} is not a readable fast_td3.py checkpoint (there is no such "
+        "file); pass a checkpoints/*.pt written by fast_td3.py")
     old_version = tmp_path / "old.pt"
     torch.save({"algorithm": "fast_td3", "config": {"env": "Pendulum-v1", "num_updatez": 2}, "agent": {},
                 "counters": {"env_steps": 0}, "rng": {}}, old_version)
@@ -226,8 +238,8 @@ def test_corrupt_replay_buffer_is_refused_and_left_alone(tmp_path, capsys):
     bad = checkpoints / "final.buffer"
     bad.write_bytes(b"truncated")
     text = run_bad(["--resume", str(checkpoints / "final.pt"), "--total-steps", "80"], capsys)
-    assert text.startswith(f"fast_td3.py: error: cannot read replay buffer {bad}:")
-    assert text.endswith("delete it to resume with an empty buffer")
+    assert text == (f"fast_td3.py: error: {bad} is not a fast_td3.py replay buffer; "
+                    "delete it to resume with an empty buffer")
     torch.save({"weights": 1}, bad)
     text = run_bad(["--resume", str(checkpoints / "final.pt"), "--total-steps", "80"], capsys)
     assert text == (f"fast_td3.py: error: {bad} is not a fast_td3.py replay buffer; "

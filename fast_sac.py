@@ -14,8 +14,7 @@ Differences from plain SAC (Haarnoja et al., 2018; CleanRL's sac_continuous_acti
 - Speed: bf16 autocast, torch.compile with CUDA graphs, and (--overlap) the updates on a CUDA stream of
   their own while the envs step; only metrics rows, evaluations and checkpoints wait for the device.
 
-Run ``python fast_sac.py --env T1JoystickRough`` (defaults from hparams.yaml; ``--help`` shows them for
-that env). The run plumbing, the same in every algorithm script, is the appendix at the end.
+Run ``python fast_sac.py --env T1JoystickRough`` (defaults: hparams.yaml; ``--help`` shows them for that env).
 """
 
 from __future__ import annotations
@@ -349,9 +348,8 @@ class FastSAC(nn.Module):
         self.autocast = dict(device_type=torch.device(device).type, dtype=torch.bfloat16, enabled=False)
 
     def normalize(self, obs: torch.Tensor, critic_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if not self.args.obs_normalization:
-            return obs, critic_obs
-        return self.obs_norm(obs), self.critic_obs_norm(critic_obs)
+        normalized = self.args.obs_normalization
+        return (self.obs_norm(obs), self.critic_obs_norm(critic_obs)) if normalized else (obs, critic_obs)
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor) -> torch.Tensor:
@@ -521,8 +519,7 @@ FIXED_ON_RESUME = ("env", "num_envs", "actor_hidden_dims", "critic_hidden_dims",
                    "obs_normalization", "reward_normalization", "actor_init_scale", "log_std_min", "log_std_max")
 
 
-def steps_per_iteration(args: Args) -> int:
-    return args.num_envs
+steps_per_iteration = lambda args: args.num_envs  # env steps per iteration
 
 
 def checks(args: Args, saved: dict | None) -> list[tuple[bool, str]]:

@@ -1,17 +1,16 @@
 """FastTD3: TD3 scaled up with massively parallel simulation, huge batches and a distributional critic.
 
 Differences from plain TD3 (Fujimoto et al., 2018; CleanRL's td3_continuous_action.py):
-- Thousands of envs step in parallel: an *iteration* is one step of every env, then ``num_updates`` updates
-  on batches of 32,768; n-step returns from a per-env ring replay buffer on the training device.
-- Distributional twin critics (C51) over ``num_atoms`` returns in [v_min, v_max], trained by cross-entropy
-  to the projected n-step target; clipped double Q takes, per sample, the target critic of smaller mean.
-- Exploration noise of a per-env scale ~ U[std_min, std_max], redrawn when that env resets; running
-  observation normalisation; the critic sees privileged observations; no target actor by default.
-- Speed: bf16 autocast, torch.compile with CUDA graphs, and (--overlap) the updates on a CUDA stream of
-  their own while the envs step; only metrics rows, evaluations and checkpoints wait for the device.
+- Thousands of envs step in parallel: an *iteration* is one step of every env, then ``num_updates`` updates on
+  batches of 32,768; n-step returns from a per-env ring replay buffer on the training device.
+- Distributional twin critics (C51) over ``num_atoms`` returns in [v_min, v_max], trained by cross-entropy to the
+  projected n-step target; clipped double Q takes, per sample, the target critic of smaller mean.
+- Exploration noise of a per-env scale ~ U[std_min, std_max], redrawn when that env resets; running observation
+  normalisation; the critic sees privileged observations; no target actor by default.
+- Speed: bf16 autocast, torch.compile with CUDA graphs, and (--overlap) the updates on a CUDA stream of their own
+  while the envs step; only metrics rows, evaluations and checkpoints wait for the device.
 
-Run ``python fast_td3.py --env T1JoystickRough`` (defaults from hparams.yaml; ``--help`` shows them for
-that env). The run plumbing, the same in every algorithm script, is the appendix at the end.
+Run ``python fast_td3.py --env T1JoystickRough`` (defaults: hparams.yaml; ``--help`` shows them for that env).
 """
 
 from __future__ import annotations
@@ -316,9 +315,8 @@ class FastTD3(nn.Module):
         self.autocast = dict(device_type=torch.device(device).type, dtype=torch.bfloat16, enabled=False)
 
     def normalize(self, obs: torch.Tensor, critic_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if not self.args.obs_normalization:
-            return obs, critic_obs
-        return self.obs_norm(obs), self.critic_obs_norm(critic_obs)
+        normalized = self.args.obs_normalization
+        return (self.obs_norm(obs), self.critic_obs_norm(critic_obs)) if normalized else (obs, critic_obs)
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor) -> torch.Tensor:
@@ -473,8 +471,7 @@ FIXED_ON_RESUME = ("env", "actor_hidden_dims", "critic_hidden_dims", "num_atoms"
                    "obs_normalization", "reward_normalization", "actor_init_scale")
 
 
-def steps_per_iteration(args: Args) -> int:
-    return args.num_envs
+steps_per_iteration = lambda args: args.num_envs  # env steps per iteration
 
 
 def checks(args: Args, saved: dict | None) -> list[tuple[bool, str]]:

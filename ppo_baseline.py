@@ -20,8 +20,7 @@ of rsl_rl and Brax PPO:
 - Speed: bf16 autocast (hidden layers only: values and means come from fp32 output layers) and torch.compile
   (CUDA graphs with mode reduce-overhead); only metrics rows, evaluations and checkpoints wait for the device.
 
-Run ``python ppo_baseline.py --env T1JoystickFlatTerrain`` (defaults from hparams.yaml, section ``ppo``; ``--help``
-shows them for that env). The run plumbing, the same in every algorithm script, is the appendix at the end.
+Run ``python ppo_baseline.py --env T1JoystickFlatTerrain`` (defaults: hparams.yaml, section ``ppo``; ``--help``).
 """
 
 from __future__ import annotations
@@ -284,9 +283,8 @@ class PPO(nn.Module):
         return self.optimizer.param_groups[0]["lr"]
 
     def normalize(self, obs: torch.Tensor, critic_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if not self.args.obs_normalization:
-            return obs, critic_obs
-        return self.obs_norm(obs), self.critic_obs_norm(critic_obs)
+        normalized = self.args.obs_normalization
+        return (self.obs_norm(obs), self.critic_obs_norm(critic_obs)) if normalized else (obs, critic_obs)
 
     @torch.no_grad()
     def update_normalizers(self, obs: torch.Tensor, critic_obs: torch.Tensor) -> None:
@@ -421,8 +419,7 @@ FIXED_ON_RESUME = ("env", "num_envs", "num_steps_per_env", "actor_hidden_dims", 
                    "obs_normalization", "init_noise_std")
 
 
-def steps_per_iteration(args: Args) -> int:
-    return args.num_envs * args.num_steps_per_env
+steps_per_iteration = lambda args: args.num_envs * args.num_steps_per_env  # env steps per iteration (a rollout)
 
 
 def checks(args: Args, saved: dict | None) -> list[tuple[bool, str]]:

@@ -438,8 +438,8 @@ def test_bad_checkpoints_and_changed_architecture_are_refused(tmp_path, capsys):
     bad = tmp_path / "final.pt"
     bad.write_bytes(b"not a checkpoint at all")
     text = run_bad(["--resume", str(bad)], capsys)
-    assert text == (f"ppo_baseline.py: error: {bad} is not a readable ppo_baseline.py checkpoint; pass a checkpoints/*.pt "
-                    "written by ppo_baseline.py")
+    assert text == (f"ppo_baseline.py: error: {bad} is not a readable ppo_baseline.py checkpoint; pass a "
+                    "checkpoints/*.pt written by ppo_baseline.py")
     assert bad.read_bytes() == b"not a checkpoint at all"
     other = tmp_path / "td3.pt"
     torch.save({"algorithm": "fast_td3", "config": {}}, other)

@@ -49,7 +49,7 @@ import tyro
 import yaml
 from tqdm import tqdm
 
-from envs import EnvError, auto_num_workers, check_env_options, make_env, resolve_env, user_cache_dir
+from envs import EnvError, EnvWorkerDied, auto_num_workers, check_env_options, make_env, resolve_env, user_cache_dir
 from envs.options import EnvOptions, env_options_of
 
 ALGORITHM = "ppo"  # its section in hparams.yaml
@@ -814,8 +814,6 @@ class Run:
         return self
 
     def __exit__(self, error_type, error, _) -> None:
-        from envs import EnvWorkerDied
-
         try:  # a dead env worker stops the run as a stop signal does (the training state is intact)
             died = error_type is not None and issubclass(error_type, EnvWorkerDied)
             if error_type is None or died:

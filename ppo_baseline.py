@@ -471,6 +471,11 @@ class ConfigError(ValueError):
     """Bad hyperparameters or checkpoint; the message names the problem and the fix."""
 
 
+class RunStopped(RuntimeError):
+    """The run cannot go on (its training diverged, or its last checkpoint cannot be written); the message says what
+    happened and which checkpoint resumes it."""
+
+
 class NothingToTrain(ConfigError):
     """A finished run resumed without more steps or time; ``flag`` is the one to raise (for scripts/reproduce.py)."""
 
@@ -736,6 +741,7 @@ class Run:
         self.owes_evaluation = self.done and checkpoint is not None and Path(args.resume).name != "final.pt"
         self.row, self.env_log, self.shown_eval, self.interval_s, self.interval_iterations = {}, {}, NAN, 0.0, 0
         self.episodes = torch.zeros(3, device=envs.device)  # return, length and count of the episodes since a row
+        self.finite: set[str] = set()  # the losses finite in a row so far (NaN until their first update)
         self.mark = time.perf_counter()  # the clock runs from here: the first reset (and compile) is training time
 
     def going(self) -> bool:
@@ -770,6 +776,12 @@ class Run:
             returns, lengths, count = self.episodes.tolist()  # waits for the device: with evaluations, the only sync
             self.episodes.zero_()
             extra = {**metrics(), **{f"env/{key}": value.float().mean().item() for key, value in self.env_log.items()}}
+            losses = {key: value for key, value in extra.items() if key.endswith("_loss")}
+            if bad := [f"{key} {value}" for key, value in losses.items()
+                       if key in self.finite and not math.isfinite(value)]:
+                raise RunStopped(f"{', '.join(bad)} at env step {counters['env_steps']}: the training diverged; no "
+                                 f"checkpoint is written (its state is corrupt); {self.newest()}")
+            self.finite.update(key for key, value in losses.items() if math.isfinite(value))
             self.tick()
             self.log({"env_steps_per_s": self.interval_iterations * self.per_iteration / max(self.interval_s, 1e-9),
                       "iteration_s": self.interval_s / self.interval_iterations,
@@ -779,7 +791,7 @@ class Run:
                          else {"eval_return": NAN, "eval_length": NAN}), **extra})
             self.interval_s, self.interval_iterations = 0.0, 0
         if due(args.save_interval) and not (self.done or self.stop):  # a stop's own checkpoint comes at the end
-            self.checkpoint(f"step_{counters['env_steps']}.pt")
+            self.checkpoint(f"step_{counters['env_steps']}.pt", periodic=True)
 
     def evaluation(self, record: bool) -> dict:
         """The mean eval return and length, NaN when a stop signal cut it short; a video where ``record``."""
@@ -796,12 +808,33 @@ class Run:
         self.logger.log(self.row)
         self.bar.set_postfix(ret=f"{self.row.get('train_return', NAN):.3g}", eval=f"{self.shown_eval:.3g}")
 
-    def checkpoint(self, name: str, on_stop: bool = False) -> None:
-        path = self.dir / "checkpoints" / name
+    def newest(self, intact: bool = False) -> str:
+        """The newest checkpoint on disk (a *.tmp is a write cut short), with the command that resumes it."""
+        newest = max((self.dir / "checkpoints").glob("*.pt"), default=None, key=lambda path: (  # ties: by env step
+            path.stat().st_mtime_ns, int(path.stem[5:]) if path.stem[5:].isdigit() else math.inf))
+        if intact:
+            return f"the previous checkpoint {newest} is intact" if newest else "there is no earlier checkpoint"
+        return (f"the newest checkpoint is {newest}: continue with python {SCRIPT} --resume {newest}" if newest else
+                "there is no checkpoint to resume: start a new run")
+
+    def checkpoint(self, name: str, on_stop: bool = False, periodic: bool = False) -> None:
+        """Writes checkpoints/``name`` (and its buffer): never of a non-finite agent; where the disk is full (or --out
+        unwritable) a periodic one is skipped with a warning, the last one stops the run naming the one to resume."""
+        path = target = self.dir / "checkpoints" / name
+        if not torch.stack([param.isfinite().all() for param in self.agent.parameters()]).all():  # one sync
+            raise RunStopped(f"the agent's parameters are non-finite at env step {self.counters['env_steps']}: the "
+                             f"training diverged; {name} is not written; {self.newest()}")
         path.with_suffix(".buffer").unlink(missing_ok=True)  # one of an abandoned branch of the run must not pair
-        save_checkpoint(path, self.agent, self.args, dict(self.counters), self.generators)
-        if self.buffer is not None and self.args.save_buffer in (("always", "on_stop") if on_stop else ("always",)):
-            save_replay_buffer(path, self.buffer)
+        try:
+            save_checkpoint(path, self.agent, self.args, dict(self.counters), self.generators)
+            target = path.with_suffix(".buffer")
+            if self.buffer is not None and self.args.save_buffer in (("always", "on_stop") if on_stop else ("always",)):
+                save_replay_buffer(path, self.buffer)
+        except OSError as error:  # ENOSPC, EFBIG, EACCES: the file written aside is gone, the older ones are intact
+            if not periodic:
+                raise RunStopped(f"cannot write {target} ({error}); {self.newest()} once {self.dir} has room (free "
+                                 "disk space) and is writable") from None
+            tqdm.write(f"warning: cannot write {target} ({error}); training goes on and {self.newest(intact=True)}")
         self.mark = time.perf_counter()
 
     def __enter__(self) -> Run:
@@ -849,12 +882,16 @@ class MetricsLogger:
         rewrite = self.tensorboard is None or any(key not in self.columns for key in row)
         if self.tensorboard is None:
             if self.resume_env_steps is not None and self.path.exists():
-                with open(self.path, newline="") as f:
-                    reader = csv.DictReader(f)
-                    old, self.columns = list(reader), list(reader.fieldnames or [])
-                self.rows = [line for line in old if float(line["env_steps"]) <= self.resume_env_steps]
-                if len(self.rows) < len(old):
-                    tqdm.write(f"metrics.csv: dropped {len(old) - len(self.rows)} rows logged after env step "
+                text = self.path.read_text()  # a row cut short (a kill -9 as it was appended) has no line end
+                reader = csv.DictReader(text[:text.rfind("\n") + 1].splitlines())
+                old, self.columns = list(reader), list(reader.fieldnames or [])
+                whole = [line for line in old if None not in line and None not in line.values()  # its every field
+                         and re.fullmatch(r"\d+", line["env_steps"])]
+                self.rows = [line for line in whole if int(line["env_steps"]) <= self.resume_env_steps]
+                if torn := len(old) - len(whole) + (text[-1:] not in "\n"):  # not "" nor a line end
+                    tqdm.write(f"metrics.csv: dropped {torn} rows cut short (a kill as they were written)")
+                if len(self.rows) < len(whole):
+                    tqdm.write(f"metrics.csv: dropped {len(whole) - len(self.rows)} rows logged after env step "
                                f"{self.resume_env_steps} (the checkpoint's); the resumed run logs them again")
             from torch.utils.tensorboard import SummaryWriter
 
@@ -889,15 +926,23 @@ def save_checkpoint(path: Path, agent, args: Args, counters: dict, generators: d
     state = {"algorithm": TAG, "config": dataclasses.asdict(args), "agent": agent.full_state(), "counters": counters,
              "rng": rng_state(next(agent.parameters()).device, generators)}
     path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(state, path.with_suffix(".tmp"))
-    os.replace(path.with_suffix(".tmp"), path)
+    try:
+        torch.save(state, path.with_suffix(".tmp"))
+        os.replace(path.with_suffix(".tmp"), path)
+    finally:  # a write that failed (a full disk) leaves no part of itself
+        with contextlib.suppress(OSError):
+            path.with_suffix(".tmp").unlink(missing_ok=True)
 
 
 def save_replay_buffer(checkpoint_path: Path, buffer) -> None:
     """<checkpoint>.buffer, written aside and renamed; older buffers (GiBs each) and writes cut short go."""
     path = checkpoint_path.with_suffix(".buffer")
-    torch.save({"algorithm": TAG, **buffer.state_dict()}, path.with_suffix(".buffer.tmp"))
-    os.replace(path.with_suffix(".buffer.tmp"), path)
+    try:
+        torch.save({"algorithm": TAG, **buffer.state_dict()}, path.with_suffix(".buffer.tmp"))
+        os.replace(path.with_suffix(".buffer.tmp"), path)
+    finally:
+        with contextlib.suppress(OSError):
+            path.with_suffix(".buffer.tmp").unlink(missing_ok=True)
     for older in {*path.parent.glob("*.buffer"), *path.parent.glob("*.buffer.tmp")} - {path}:
         older.unlink()
 
@@ -927,6 +972,27 @@ def restore_rng(rng: dict, device: torch.device, generators: dict | None = None)
     random.setstate(rng["python"])
     for name, generator in (generators or {}).items():
         generator.set_state(rng["generators"][name])
+
+
+MEMORY: dict = {}  # the replay buffer's size and the memory free before it, for a start that runs out of memory
+
+
+def fit_memory(device: torch.device, per_step: int, num_envs: int, capacity: int) -> None:
+    """Notes a replay buffer of ``num_envs`` x ``capacity`` steps of ``per_step`` bytes; ConfigError if too big."""
+    MEMORY.update(device=device, per_step=per_step, num_envs=num_envs, capacity=capacity, free=free_memory(device))
+    if MEMORY["free"] is not None and per_step * num_envs * capacity > MEMORY["free"]:
+        raise ConfigError(memory_advice())
+
+
+def memory_advice(share: float = 1.0) -> str:
+    """What the replay buffer needs, and the largest --buffer-size or --num-envs that fits ``share`` of free memory."""
+    if MEMORY.get("free") is None:
+        return "use fewer --num-envs" + (" or a smaller --buffer-size" if MEMORY else "")
+    num_envs, capacity, free = MEMORY["num_envs"], MEMORY["capacity"], MEMORY["free"]
+    needed = MEMORY["per_step"] * num_envs * capacity
+    return (f"the replay buffer ({num_envs} envs x {capacity} steps) needs {needed / 2**30:.1f} GiB but "
+            f"{MEMORY['device']} has {free / 2**30:.1f} GiB free; lower --buffer-size to at most "
+            f"{int(capacity * share * free / needed)} or --num-envs to at most {int(num_envs * share * free / needed)}")
 
 
 def free_memory(device: torch.device) -> int | None:
@@ -971,10 +1037,15 @@ def evaluate(agent, eval_envs, video: Path | None = None, interrupt: list | None
 
 def main(argv: list[str] | None = None) -> dict:
     """Trains as the command line says; returns the last metrics row."""
+    MEMORY.clear()
     try:
         return train(*parse_args(argv))
-    except (ConfigError, EnvError) as error:  # EnvError: building envs; EnvWorkerDied: a dead worker, checkpointed
+    except (ConfigError, EnvError, RunStopped) as error:  # EnvError: building envs; EnvWorkerDied: a dead worker
         sys.exit(f"{SCRIPT}: error: {error}")
+    except torch.OutOfMemoryError as error:  # past fit_memory(): the networks, envs, compiles or first updates
+        rest = " (half the free memory: the rest is for the networks and envs)" * bool(MEMORY.get("free"))
+        sys.exit(f"{SCRIPT}: error: out of memory ({'. '.join(str(error).split('. ')[:2]).rstrip('.')}); "
+                 f"{memory_advice(0.5)}{rest}")
     except KeyboardInterrupt:  # Ctrl-C outside the training loop (env start-up, compiles), which catches its own
         print(f"\n{SCRIPT}: interrupted outside the training loop; checkpoints written so far are kept",
               file=sys.stderr)

@@ -111,7 +111,8 @@ def test_a_replay_buffer_too_big_for_the_gpu_stops_with_the_fix(module, monkeypa
         module.ReplayBuffer(4096, 10240, num_obs=85, num_critic_obs=180, num_actions=23, device="cuda")
     assert str(error.value) == (
         f"the replay buffer (4096 envs x 10240 steps) needs {needed / 2**30:.1f} GiB but cuda has 60.0 GiB "
-        f"free; lower --buffer-size to at most {int(10240 * free / needed)} or use fewer --num-envs")
+        f"free; lower --buffer-size to at most {int(10240 * free / needed)} or --num-envs to at most "
+        f"{int(4096 * free / needed)}")
 
 
 @pytest.mark.parametrize("module", [fast_td3, fast_sac])
@@ -127,7 +128,8 @@ def test_a_replay_buffer_too_big_for_host_memory_stops_with_the_fix(module):
     with pytest.raises(module.ConfigError) as error:
         module.ReplayBuffer(2, capacity, num_obs=3, num_critic_obs=3, num_actions=1, device="cpu")
     pattern = (rf"the replay buffer \(2 envs x {capacity} steps\) needs {2 * capacity * per_transition / 2**30:.1f} "
-               rf"GiB but cpu has ([0-9.]+) GiB free; lower --buffer-size to at most ([0-9]+) or use fewer --num-envs")
+               rf"GiB but cpu has ([0-9.]+) GiB free; lower --buffer-size to at most ([0-9]+) or --num-envs to at "
+               "most 0")
     match = re.fullmatch(pattern, str(error.value))
     assert match, str(error.value)
     assert float(match[1]) == pytest.approx(available / 2**30, rel=0.25)

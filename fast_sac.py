@@ -912,7 +912,7 @@ class Run:
         newest = max((self.dir / "checkpoints").glob("*.pt"), default=None, key=lambda path: (  # ties: by env step
             path.stat().st_mtime_ns, int(path.stem[5:]) if path.stem[5:].isdigit() else math.inf))
         if intact:
-            return f"the previous checkpoint {newest} is intact" if newest else "there is no earlier checkpoint"
+            return f"the newest checkpoint {newest} is intact" if newest else "there is no earlier checkpoint"
         return (f"the newest checkpoint is {newest}: continue with python {SCRIPT} --resume {newest}" if newest else
                 "there is no checkpoint to resume: start a new run")
 
@@ -1025,23 +1025,29 @@ def save_checkpoint(path: Path, agent, args: Args, counters: dict, generators: d
     state = {"algorithm": TAG, "config": dataclasses.asdict(args), "agent": agent.full_state(), "counters": counters,
              "rng": rng_state(next(agent.parameters()).device, generators)}
     path.parent.mkdir(parents=True, exist_ok=True)
+    write_aside(state, path, path.with_suffix(".tmp"))
+
+
+def write_aside(state: dict, path: Path, tmp: Path) -> None:
+    """torch.save to ``tmp``, then renamed to ``path``. A write that fails leaves no part of itself and raises its
+    OSError (ENOSPC, EFBIG, EACCES), which torch's writer reports as a RuntimeError (its cause, from a Python file)."""
     try:
-        torch.save(state, path.with_suffix(".tmp"))
-        os.replace(path.with_suffix(".tmp"), path)
-    finally:  # a write that failed (a full disk) leaves no part of itself
+        with open(tmp, "wb") as f:
+            torch.save(state, f)
+        os.replace(tmp, path)
+    except RuntimeError as error:
+        if isinstance(error.__context__, OSError):
+            raise error.__context__ from None
+        raise
+    finally:
         with contextlib.suppress(OSError):
-            path.with_suffix(".tmp").unlink(missing_ok=True)
+            tmp.unlink(missing_ok=True)
 
 
 def save_replay_buffer(checkpoint_path: Path, buffer) -> None:
     """<checkpoint>.buffer, written aside and renamed; older buffers (GiBs each) and writes cut short go."""
     path = checkpoint_path.with_suffix(".buffer")
-    try:
-        torch.save({"algorithm": TAG, **buffer.state_dict()}, path.with_suffix(".buffer.tmp"))
-        os.replace(path.with_suffix(".buffer.tmp"), path)
-    finally:
-        with contextlib.suppress(OSError):
-            path.with_suffix(".buffer.tmp").unlink(missing_ok=True)
+    write_aside({"algorithm": TAG, **buffer.state_dict()}, path, path.with_suffix(".buffer.tmp"))
     for older in {*path.parent.glob("*.buffer"), *path.parent.glob("*.buffer.tmp")} - {path}:
         older.unlink()
 

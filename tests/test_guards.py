@@ -6,6 +6,8 @@ with the checkpoint to resume; a start that runs out of memory says what the rep
 import errno
 import math
 import os
+import resource
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -112,9 +114,10 @@ KILLED_MID_WRITE = """
 import os, signal, sys, torch
 import fast_td3
 save = torch.save
-def save_half(state, path):  # half the file, then the kill
-    save(state, path)
-    os.truncate(path, os.path.getsize(path) // 2)
+def save_half(state, f):  # half the file, then the kill
+    save(state, f)
+    f.flush()
+    os.truncate(f.name, os.path.getsize(f.name) // 2)
     os.kill(os.getpid(), signal.SIGKILL)
 torch.save = save_half
 fast_td3.main(sys.argv[1:])
@@ -140,11 +143,11 @@ def fail_writing(monkeypatch, name: str) -> None:
     """torch.save of checkpoints/``name`` writes part of the file, then the disk is full."""
     save = torch.save
 
-    def save_or_fail(state, path):
-        if Path(path).name == name:
-            Path(path).write_bytes(b"half a checkpoint")
+    def save_or_fail(state, f):
+        if Path(f.name).name == name:
+            f.write(b"half a checkpoint")
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        return save(state, path)
+        return save(state, f)
 
     monkeypatch.setattr(torch, "save", save_or_fail)
 
@@ -155,7 +158,7 @@ def test_a_periodic_checkpoint_on_a_full_disk_is_skipped_with_a_warning(tmp_path
     fast_td3.main([*TINY, "--total-steps", "32", "--out", str(out)])
     checkpoints = out / "checkpoints"
     assert (f"warning: cannot write {checkpoints / 'step_16.pt'} ([Errno 28] No space left on device); training goes "
-            f"on and the previous checkpoint {checkpoints / 'step_8.pt'} is intact") in capsys.readouterr().out
+            f"on and the newest checkpoint {checkpoints / 'step_8.pt'} is intact") in capsys.readouterr().out
     assert sorted(path.name for path in checkpoints.iterdir()) == ["final.pt", "step_24.pt", "step_8.pt"]
     assert_loads_finite(checkpoints / "step_8.pt")
 
@@ -177,6 +180,32 @@ def test_a_last_checkpoint_on_a_full_disk_stops_with_the_one_to_resume(tmp_path,
     assert not list(checkpoints.glob("*.tmp"))
     assert_loads_finite(newest)
 
+
+
+def test_checkpoints_too_large_for_the_file_system_leave_the_older_ones(tmp_path):
+    """A real write failure: a resumed run whose files may not pass 20 kB (a checkpoint is ~45 kB) fails with EFBIG in
+    torch.save: its periodic checkpoint is skipped with a warning, its final.pt leaves the older final.pt intact."""
+    out = tmp_path / "run"
+    fast_td3.main([*TINY, "--total-steps", "16", "--out", str(out)])
+    final = out / "checkpoints" / "final.pt"
+    before = final.read_bytes()
+
+    def limit_file_size():  # SIGXFSZ ignored (Python's default too): a write past the limit fails with EFBIG
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, resource.RLIM_INFINITY))
+
+    limited = subprocess.run([sys.executable, "fast_td3.py", "--resume", str(final), "--total-steps", "32"], cwd=REPO,
+                             capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)},
+                             preexec_fn=limit_file_size)
+    assert limited.returncode == 1, limited.stderr[-2000:]
+    assert (f"warning: cannot write {out / 'checkpoints' / 'step_24.pt'} ([Errno 27] File too large); training goes "
+            f"on and the newest checkpoint {final} is intact") in limited.stdout
+    assert limited.stderr.strip().splitlines()[-1] == (
+        f"fast_td3.py: error: cannot write {final} ([Errno 27] File too large); the newest checkpoint is {final}: "
+        f"continue with python fast_td3.py --resume {final} once {out} has room (free disk space) and is writable")
+    assert final.read_bytes() == before
+    assert sorted(path.name for path in (out / "checkpoints").iterdir()) == ["final.pt", "step_8.pt"]
+    assert fast_td3.main(["--resume", str(final), "--total-steps", "32"])["env_steps"] == 32
 
 OUT_OF_MEMORY = ("CUDA out of memory. Tried to allocate 0.45 GiB. GPU 0 has a total capacity of 79.19 GiB of which "
                  "0.30 GiB is free. Of the allocated memory 78.2 GiB is allocated by PyTorch")

@@ -207,6 +207,28 @@ def test_checkpoints_too_large_for_the_file_system_leave_the_older_ones(tmp_path
     assert sorted(path.name for path in (out / "checkpoints").iterdir()) == ["final.pt", "step_8.pt"]
     assert fast_td3.main(["--resume", str(final), "--total-steps", "32"])["env_steps"] == 32
 
+
+WRITE_ASIDE_LIMITED = """
+import resource, signal, sys, torch
+from pathlib import Path
+import fast_td3
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, resource.RLIM_INFINITY))
+try:
+    fast_td3.write_aside({"weights": torch.zeros(100_000)}, Path(sys.argv[1]), Path(sys.argv[1] + ".tmp"))
+except OSError as error:
+    print(repr(error))
+"""
+
+
+def test_a_write_past_the_file_size_limit_raises_its_oserror_and_leaves_nothing(tmp_path):
+    """Where the limit is passed inside torch's zip writer, torch raises a RuntimeError ("unexpected pos"); the
+    OSError (EFBIG) behind it is what write_aside raises, as for a full disk (ENOSPC)."""
+    written = subprocess.run([sys.executable, "-c", WRITE_ASIDE_LIMITED, str(tmp_path / "state.pt")], cwd=REPO,
+                             capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert written.stdout.strip() == "OSError(27, 'File too large')", written.stderr[-2000:]
+    assert not list(tmp_path.iterdir())
+
 OUT_OF_MEMORY = ("CUDA out of memory. Tried to allocate 0.45 GiB. GPU 0 has a total capacity of 79.19 GiB of which "
                  "0.30 GiB is free. Of the allocated memory 78.2 GiB is allocated by PyTorch")
 

@@ -1042,9 +1042,12 @@ def memory_advice(share: float = 1.0) -> str:
         return "use fewer --num-envs" + (" or a smaller --buffer-size" if MEMORY else "")
     num_envs, capacity, free = MEMORY["num_envs"], MEMORY["capacity"], MEMORY["free"]
     needed = MEMORY["per_step"] * num_envs * capacity
-    return (f"the replay buffer ({num_envs} envs x {capacity} steps) needs {needed / 2**30:.1f} GiB but "
-            f"{MEMORY['device']} has {free / 2**30:.1f} GiB free; lower --buffer-size to at most "
-            f"{int(capacity * share * free / needed)} or --num-envs to at most {int(num_envs * share * free / needed)}")
+    buffer = f"the replay buffer ({num_envs} envs x {capacity} steps) needs {needed / 2**30:.1f} GiB"
+    if needed <= share * free:  # not the buffer's doing
+        return f"{buffer} of the {free / 2**30:.1f} GiB free on {MEMORY['device']}; use fewer --num-envs"
+    return (f"{buffer} but {MEMORY['device']} has {free / 2**30:.1f} GiB free; lower --buffer-size to at most "
+            f"{int(capacity * share * free / needed)} or --num-envs to at most {int(num_envs * share * free / needed)}"
+            + " (half the free memory: the rest is for the networks and envs)" * (share < 1))
 
 
 def free_memory(device: torch.device) -> int | None:
@@ -1095,9 +1098,8 @@ def main(argv: list[str] | None = None) -> dict:
     except (ConfigError, EnvError, RunStopped) as error:  # EnvError: building envs; EnvWorkerDied: a dead worker
         sys.exit(f"{SCRIPT}: error: {error}")
     except torch.OutOfMemoryError as error:  # past fit_memory(): the networks, envs, compiles or first updates
-        rest = " (half the free memory: the rest is for the networks and envs)" * bool(MEMORY.get("free"))
         sys.exit(f"{SCRIPT}: error: out of memory ({'. '.join(str(error).split('. ')[:2]).rstrip('.')}); "
-                 f"{memory_advice(0.5)}{rest}")
+                 f"{memory_advice(0.5)}")
     except KeyboardInterrupt:  # Ctrl-C outside the training loop (env start-up, compiles), which catches its own
         print(f"\n{SCRIPT}: interrupted outside the training loop; checkpoints written so far are kept",
               file=sys.stderr)

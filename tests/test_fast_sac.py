@@ -474,10 +474,12 @@ def test_incomplete_or_misfitting_checkpoint_is_refused_and_left_alone(tmp_path,
     def out_of_memory(agent, state):
         raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
 
-    # out of memory while loading is a RuntimeError too, but not a checkpoint that does not fit: it propagates
+    # out of memory while loading is a RuntimeError too, but not a checkpoint that does not fit: it says so
     monkeypatch.setattr(fast_sac.FastSAC, "load_full_state", out_of_memory)
-    with pytest.raises(torch.OutOfMemoryError, match="CUDA out of memory"):
-        fast_sac.main(["--resume", str(misfit), "--out", str(out), "--num-eval-envs", "2"])
+    monkeypatch.setattr(fast_sac, "free_memory", lambda device: 2**30)
+    text = run_bad(["--resume", str(misfit), "--out", str(out), "--num-eval-envs", "2"], capsys)
+    assert text == ("fast_sac.py: error: out of memory (CUDA out of memory. Tried to allocate 2.00 GiB); the replay "
+                    "buffer (4 envs x 50000 steps) needs 0.0 GiB of the 1.0 GiB free on cpu; use fewer --num-envs")
 
 
 def test_unknown_env_and_missing_env(tmp_path, capsys):

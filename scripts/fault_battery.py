@@ -343,16 +343,20 @@ def worker_sigkill(work: Path, seed: int = 0, **_) -> dict:
 
 
 def kill9_case(work: Path, kills: int = 20, seed: int = 0, **_) -> dict:
-    """kill -9 of the training process at ``kills`` seeded moments, half of them as a checkpoint, replay buffer or
+    """kill -9 of the training process at ``kills`` seeded moments, at random or as a checkpoint, its replay buffer or
     metrics.csv is being written (a *.tmp seen), each followed by --resume from the newest complete checkpoint."""
     rng = random.Random(seed)
     checks, out, log = Checks(), work / "run", work / "runs.log"
     # a checkpoint and a 2.6 MB replay buffer every iteration: writes are most of the run's time
     flags = [*TINY, "--buffer-size", "20000", "--total-steps", "1000000", "--log-interval", "1", "--save-interval", "1",
              "--save-buffer", "always"]
-    modes = ["write" if i % 2 else "random" for i in range(kills)]
+    # every 5th the moment metrics.csv is rewritten (the first row after a start), half the rest as a checkpoint or
+    # its replay buffer is being written
+    modes = ["metrics" if i % 5 == 4 else "checkpoint" if i % 2 else "random" for i in range(kills)]
     rng.shuffle(modes)
-    counts = {"during a write (a *.tmp seen)": 0, "with a *.tmp left behind": 0, "at a random moment": 0}
+    counts = {"at a random moment": 0, "as checkpoints were written (a *.tmp seen)": 0,
+              "as metrics.csv was written (a *.tmp seen)": 0, "with a *.tmp left behind": 0}
+    left_kinds: dict[str, int] = {}
     previous, all_loaded, monotone, continued = -1, True, True, True
     for i, mode in enumerate(modes):
         newest, steps = newest_complete(out) if out.exists() else (None, -1)
@@ -374,17 +378,22 @@ def kill9_case(work: Path, kills: int = 20, seed: int = 0, **_) -> dict:
                 time.sleep(rng.uniform(0.0, 3.0))  # start-up (imports, envs) takes ~2 s of it
                 counts["at a random moment"] += 1
             else:
-                seen = lambda before=tmps_before: bool(set(out.glob("**/*.tmp")) - before)
+                pattern = "checkpoints/*.tmp" if mode == "checkpoint" else "metrics.tmp"
+                seen = lambda before=tmps_before, pattern=pattern: bool(set(out.glob(pattern)) - before)
                 if not wait_for(seen, process, poll=0.0005):
-                    checks.add(False, f"kill {i}: a write seen before the run ended ({tail(log.read_text())})")
+                    checks.add(False, f"kill {i}: a {mode} write seen before the run ended ({tail(log.read_text())})")
                     break
-                counts["during a write (a *.tmp seen)"] += 1
+                counts["as checkpoints were written (a *.tmp seen)" if mode == "checkpoint" else
+                       "as metrics.csv was written (a *.tmp seen)"] += 1
         finally:
             kill9(process)
         if process.returncode != -signal.SIGKILL:
             checks.add(False, f"kill {i}: the process was alive to be killed (exit {process.returncode})")
-        if set(out.glob("**/*.tmp")) - tmps_before:
+        if left := set(out.glob("**/*.tmp")) - tmps_before:
             counts["with a *.tmp left behind"] += 1
+            for path in left:  # step_N.tmp, step_N.buffer.tmp, metrics.tmp
+                kind = "metrics.tmp" if path.name == "metrics.tmp" else re.sub(r"step_\d+|final", "<ckpt>", path.name)
+                left_kinds[kind] = left_kinds.get(kind, 0) + 1
         if newest is not None:  # checkpoints written since carry on from the resumed one's counters
             resumed = load(newest)["counters"]
             for path in checkpoints(out):
@@ -407,7 +416,9 @@ def kill9_case(work: Path, kills: int = 20, seed: int = 0, **_) -> dict:
     rows = check_metrics(checks, out, target)
     checks.add(all(number(row["iteration"]) * 2 == number(row["env_steps"]) for row in rows),
                "every row's iteration is env_steps / 2 (no row from another branch of the run)")
-    return result("kill9", checks, f"{kills} kills ({', '.join(f'{v} {k}' for k, v in counts.items())}); the newest "
+    left = ", ".join(f"{v} {k}" for k, v in sorted(left_kinds.items())) or "none"
+    return result("kill9", checks, f"{kills} kills ({', '.join(f'{v} {k}' for k, v in counts.items())}; left: {left}); "
+                                   f"the newest "
                                    f"checkpoint reached env step {steps}; the last resume exit {final.returncode}")
 
 

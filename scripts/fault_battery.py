@@ -185,6 +185,13 @@ def newest_complete(run_dir: Path) -> tuple[Path | None, int]:
     return best, steps
 
 
+def inode_of(path: Path) -> int | None:
+    try:
+        return path.stat().st_ino
+    except OSError:
+        return None
+
+
 def sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -342,6 +349,26 @@ def worker_sigkill(work: Path, seed: int = 0, **_) -> dict:
                                             f"to env step {target}, exit {resumed.returncode}")
 
 
+CAUGHT = {"checkpoint": "as checkpoints were written (a *.tmp seen)",
+          "metrics": "as metrics.csv was written (a *.tmp seen)"}
+MISSED = "just after metrics.csv was rewritten (its *.tmp missed)"
+
+
+def catch_write(out: Path, mode: str, before: set, inode: int | None, process: subprocess.Popen) -> str | None:
+    """Polls (every 0.5 ms) for a *.tmp not in ``before`` (checkpoints/ or metrics.tmp); which kill it is, or None
+    where the run ended first. metrics.csv is rewritten once a start (a new file: another inode than ``inode``, the
+    one before the start), so that window can be missed."""
+    pattern = "checkpoints/*.tmp" if mode == "checkpoint" else "metrics.tmp"
+    deadline = time.monotonic() + TIMEOUT
+    while process.poll() is None and time.monotonic() < deadline:
+        if set(out.glob(pattern)) - before:
+            return CAUGHT[mode]
+        if mode == "metrics" and inode is not None and inode_of(out / "metrics.csv") not in (inode, None):
+            return MISSED
+        time.sleep(0.0005)
+    return None
+
+
 def kill9_case(work: Path, kills: int = 20, seed: int = 0, **_) -> dict:
     """kill -9 of the training process at ``kills`` seeded moments, at random or as a checkpoint, its replay buffer or
     metrics.csv is being written (a *.tmp seen), each followed by --resume from the newest complete checkpoint."""
@@ -354,8 +381,8 @@ def kill9_case(work: Path, kills: int = 20, seed: int = 0, **_) -> dict:
     # its replay buffer is being written
     modes = ["metrics" if i % 5 == 4 else "checkpoint" if i % 2 else "random" for i in range(kills)]
     rng.shuffle(modes)
-    counts = {"at a random moment": 0, "as checkpoints were written (a *.tmp seen)": 0,
-              "as metrics.csv was written (a *.tmp seen)": 0, "with a *.tmp left behind": 0}
+    counts = dict.fromkeys(("at a random moment", CAUGHT["checkpoint"], CAUGHT["metrics"], MISSED,
+                            "with a *.tmp left behind"), 0)
     left_kinds: dict[str, int] = {}
     previous, all_loaded, monotone, continued = -1, True, True, True
     for i, mode in enumerate(modes):
@@ -367,7 +394,7 @@ def kill9_case(work: Path, kills: int = 20, seed: int = 0, **_) -> dict:
             previous = steps
         command = (td3("--env", "Pendulum-v1", *flags, "--seed", seed, "--out", out) if newest is None else
                    td3("--resume", newest, "--total-steps", "1000000"))
-        tmps_before = set(out.glob("**/*.tmp")) if out.exists() else set()
+        tmps_before, inode = set(out.glob("**/*.tmp")) if out.exists() else set(), inode_of(out / "metrics.csv")
         process = start(command, log)
         try:
             if newest is None:  # the first kill comes once there is a checkpoint to resume
@@ -378,13 +405,11 @@ def kill9_case(work: Path, kills: int = 20, seed: int = 0, **_) -> dict:
                 time.sleep(rng.uniform(0.0, 3.0))  # start-up (imports, envs) takes ~2 s of it
                 counts["at a random moment"] += 1
             else:
-                pattern = "checkpoints/*.tmp" if mode == "checkpoint" else "metrics.tmp"
-                seen = lambda before=tmps_before, pattern=pattern: bool(set(out.glob(pattern)) - before)
-                if not wait_for(seen, process, poll=0.0005):
+                caught = catch_write(out, mode, tmps_before, inode, process)
+                if not caught:
                     checks.add(False, f"kill {i}: a {mode} write seen before the run ended ({tail(log.read_text())})")
                     break
-                counts["as checkpoints were written (a *.tmp seen)" if mode == "checkpoint" else
-                       "as metrics.csv was written (a *.tmp seen)"] += 1
+                counts[caught] += 1
         finally:
             kill9(process)
         if process.returncode != -signal.SIGKILL:

@@ -176,10 +176,13 @@ def checkpoints(run_dir: Path) -> list[Path]:
 
 
 def newest_complete(run_dir: Path) -> tuple[Path | None, int]:
-    """The checkpoint of most env steps that loads, and its env steps."""
+    """The checkpoint of most env steps that loads, and its env steps (one that does not load fails a check)."""
     best, steps = None, -1
     for path in checkpoints(run_dir):
-        with_steps = load(path)["counters"]["env_steps"]
+        try:
+            with_steps = load(path)["counters"]["env_steps"]
+        except Exception:  # noqa: BLE001
+            continue
         if with_steps > steps:
             best, steps = path, with_steps
     return best, steps
@@ -442,9 +445,9 @@ def kill9_case(work: Path, kills: int = 20, seed: int = 0, **_) -> dict:
     checks.add(all(number(row["iteration"]) * 2 == number(row["env_steps"]) for row in rows),
                "every row's iteration is env_steps / 2 (no row from another branch of the run)")
     left = ", ".join(f"{v} {k}" for k, v in sorted(left_kinds.items())) or "none"
-    return result("kill9", checks, f"{kills} kills ({', '.join(f'{v} {k}' for k, v in counts.items())}; left: {left}); "
-                                   f"the newest "
-                                   f"checkpoint reached env step {steps}; the last resume exit {final.returncode}")
+    kinds = ", ".join(f"{v} {k}" for k, v in counts.items())
+    return result("kill9", checks, f"{kills} kills ({kinds}; left: {left}); the newest checkpoint reached env step "
+                                   f"{steps}; the last resume exit {final.returncode}")
 
 
 def full_disk(work: Path, seed: int = 0, **_) -> dict:

@@ -1,7 +1,9 @@
 """Shared test setup: JAX's persistent compilation cache in a temporary folder, for this process and
 the scripts the tests run as subprocesses, so that the tests never write to the user's
-~/.cache/fast_td3 and a compilation lowered the same way again is loaded, not redone; and where the
-robot models come from (the ``menagerie_path`` fixture)."""
+~/.cache/fast_td3 and a compilation lowered the same way again is loaded, not redone; where the
+robot models come from (the ``menagerie_path`` fixture); the one compiled T1 env of the session
+(``t1_flat``); and how pytest-xdist spreads the tests over its workers (``--dist loadgroup``, see
+pytest_collection_modifyitems)."""
 
 import csv
 import os
@@ -72,6 +74,45 @@ def menagerie_path(request) -> Path:
     return path
 
 
+# The T1 env the Playground and sim-to-sim tests share (tests/test_playground.py, tests/test_sim2sim.py):
+# MJX compiles a T1 reset and step in a minute or two on 2 CPU cores, so the session builds one.
+T1_TASK, T1_NUM_ENVS, T1_EPISODE = "T1JoystickFlatTerrain", 2, 30
+T1_GROUP = "t1"  # the xdist group of the tests that use it, so that one worker holds it
+# Groups to start first, heaviest first, so that no long one is left to run alone at the end; the
+# others follow in collection order.
+HEAVY_GROUPS = (T1_GROUP, "test_playground.py", "test_playground_train.py", "test_stop_and_resume.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    """pytest-xdist's loadgroup sends the tests of one xdist_group to one worker. Each test without a
+    group of its own gets its file's, as loadfile would (its module fixtures are built once); a test
+    that uses ``t1_flat`` gets T1_GROUP, wherever it lives (the worker that built the env runs it)."""
+    for item in items:
+        if not any(item.iter_markers("xdist_group")):
+            fixtures = getattr(item, "fixturenames", ())
+            item.add_marker(pytest.mark.xdist_group(T1_GROUP if "t1_flat" in fixtures else item.path.name))
+
+    def rank(item):
+        mark = next(item.iter_markers("xdist_group"))
+        group = mark.args[0] if mark.args else mark.kwargs.get("name")
+        return HEAVY_GROUPS.index(group) if group in HEAVY_GROUPS else len(HEAVY_GROUPS)
+
+    items.sort(key=rank)  # stable: each group keeps its order
+
+
+@pytest.fixture(scope="session")
+def t1_flat(menagerie_path):
+    """T1JoystickFlatTerrain, T1_NUM_ENVS copies of T1_EPISODE-step episodes, on the CPU: built and
+    compiled once per session. Each test that uses it starts with its own reset(); envs of the same
+    configuration built while it lives (an algorithm script's, sim2sim.py's) share its compiled
+    reset and step."""
+    from envs import make_env
+
+    env = make_env(T1_TASK, T1_NUM_ENVS, 0, "cpu", episode_length=T1_EPISODE, menagerie_path=str(menagerie_path))
+    yield env
+    env.close()
+
+
 @pytest.fixture(scope="session", autouse=True)
 def jax_compilation_cache(tmp_path_factory):
     import jax
@@ -103,7 +144,8 @@ def one_torch_thread():
 def preempt():
     """Runs an algorithm script in its own process group until metrics.csv has two rows, then sends
     SIGTERM to the whole group (as `timeout` and cluster schedulers do) and returns the script's
-    stdout once it has exited with status 0."""
+    stdout once it has exited with status 0. (tests/test_stop_and_resume.py's SIGTERM test is also
+    the test that each script runs as a script: `python fast_sac.py ...`, with its env workers.)"""
 
     def run(script, argv, out, timeout_s=240):
         process = subprocess.Popen([sys.executable, str(script), *argv, "--out", str(out)],

@@ -1,7 +1,8 @@
 """PlaygroundVecEnv (envs/playground.py) against the VecEnv contract and raw MuJoCo Playground.
 
 MJX compiles slowly on CPU (a T1 step takes a minute or more), so each env is built and compiled
-once per module by a fixture, and every test that uses it starts with its own reset().
+once by a fixture (T1: the session's, conftest.t1_flat, which tests/test_sim2sim.py shares), and
+every test that uses it starts with its own reset().
 """
 
 from __future__ import annotations
@@ -36,9 +37,10 @@ def cartpole_raw_step(cartpole):
     return jax.jit(jax.vmap(cartpole.playground_env.step))
 
 
-@pytest.fixture(scope="module")
-def t1(menagerie_path) -> PlaygroundVecEnv:
-    return PlaygroundVecEnv("T1JoystickFlatTerrain", NUM_ENVS, seed=0, menagerie_path=menagerie_path)
+@pytest.fixture
+def t1(t1_flat) -> PlaygroundVecEnv:
+    """The session's T1JoystickFlatTerrain: 2 envs of 30-step episodes."""
+    return t1_flat
 
 
 def random_actions(env: PlaygroundVecEnv, generator: torch.Generator) -> torch.Tensor:
@@ -270,21 +272,21 @@ def test_t1_sizes_match_raw_playground(t1):
     assert t1.num_obs == sizes["state"][0]
     assert t1.num_critic_obs == sizes["privileged_state"][0]
     assert t1.num_actions == raw.action_size
-    assert t1.max_episode_length == 1000
+    assert t1.max_episode_length == 30  # the episode_length asked for
     # Push perturbations are off unless asked for.
     assert not raw._config.push_config.enable
 
     obs, critic_obs = t1.reset()
-    assert obs.shape == (NUM_ENVS, t1.num_obs) and critic_obs.shape == (NUM_ENVS, t1.num_critic_obs)
+    assert obs.shape == (2, t1.num_obs) and critic_obs.shape == (2, t1.num_critic_obs)
     generator = torch.Generator().manual_seed(2)
     for _ in range(3):
         obs, rewards, dones, infos = t1.step(random_actions(t1, generator))
-        assert obs.shape == (NUM_ENVS, t1.num_obs)
-        assert infos["critic_obs"].shape == (NUM_ENVS, t1.num_critic_obs)
-        assert infos["final_critic_obs"].shape == (NUM_ENVS, t1.num_critic_obs)
+        assert obs.shape == (2, t1.num_obs)
+        assert infos["critic_obs"].shape == (2, t1.num_critic_obs)
+        assert infos["final_critic_obs"].shape == (2, t1.num_critic_obs)
         assert rewards.isfinite().all() and obs.isfinite().all()
         assert "reward/tracking_lin_vel" in infos["log"]
-    assert infos["episode_length"].tolist() == [3] * NUM_ENVS
+    assert infos["episode_length"].tolist() == [3] * 2
 
 
 def test_raw_t1_reset_and_step_state_types_differ(t1):
@@ -316,6 +318,7 @@ def test_t1_domain_randomization_builds(t1, menagerie_path):
     )
     sizes = (env.num_obs, env.num_critic_obs, env.num_actions)
     assert sizes == (t1.num_obs, t1.num_critic_obs, t1.num_actions)
+    assert env.max_episode_length == 1000  # the task's own, without episode_length
 
 
 # --- names, options, Menagerie ---

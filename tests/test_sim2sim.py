@@ -3,8 +3,9 @@
 The numpy observation equals Playground's own for the same states (copied into MjData) at reset
 and along a rollout; one control step from a copied state matches Playground's step (the
 bookkeeping exactly, the physics within the MJX/MuJoCo gap); the side-by-side comparison and its
-command line run at tiny size. MJX compiles a T1 reset and step in minutes on CPU, so one env of 2
-copies is built for the module and every test starts with its own reset.
+command line run at tiny size. MJX compiles a T1 reset and step in minutes on CPU, so the tests use
+the session's env of 2 copies (conftest.t1_flat, which tests/test_playground.py shares) and every
+test starts with its own reset.
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import pytest
 import torch
 
 import fast_td3
-from envs import make_env
 from envs.sim2sim_t1 import OBS_LAYOUT, T1MujocoSim, compare, playground_noise_free, table
 
 REPO = Path(__file__).resolve().parents[1]
@@ -44,10 +44,9 @@ BOOKKEEPING = ("command", "last_action", "gait_phase_cos", "gait_phase_sin")
 
 
 @pytest.fixture(scope="module")
-def t1(menagerie_path):
-    env = make_env(TASK, NUM_ENVS, 0, "cpu", episode_length=EPISODE, menagerie_path=str(menagerie_path))
-    yield env
-    env.close()
+def t1(t1_flat):
+    assert (t1_flat.name, t1_flat.num_envs, t1_flat.max_episode_length) == (TASK, NUM_ENVS, EPISODE)
+    return t1_flat
 
 
 def one_env(tree, i: int):

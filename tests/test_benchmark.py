@@ -18,11 +18,12 @@ def load_benchmark():
 
 def tiny_argv(out: Path, num_updates: int | None = None, policy_frequency: int | None = None,
               profile: bool = False) -> list[str]:
-    """benchmark.py's arguments for Pendulum-v1 at sizes that run in seconds on CPU; the update
-    counts left as None take hparams.yaml's values."""
+    """benchmark.py's arguments for Pendulum-v1 at sizes that run in seconds on CPU, the envs stepping
+    in this process (--num-workers 1: worker processes take seconds to start); the update counts
+    left as None take hparams.yaml's values."""
     argv = ["--env", "Pendulum-v1", "--num-envs", "2", "--repeats", "2", *(["--profile"] if profile else []),
             "--out", str(out), "--", "--device", "cpu", "--batch-size", "16", "--buffer-size", "50",
-            "--actor-hidden-dims", "8", "--critic-hidden-dims", "8", "--num-atoms", "5"]
+            "--actor-hidden-dims", "8", "--critic-hidden-dims", "8", "--num-atoms", "5", "--num-workers", "1"]
     for flag, value in (("--num-updates", num_updates), ("--policy-frequency", policy_frequency)):
         if value is not None:
             argv += [flag, str(value)]

@@ -15,9 +15,11 @@ import fast_sac
 from fast_sac import Actor, squashed_gaussian_log_prob, temperature_loss
 
 REPO = Path(__file__).resolve().parents[1]
+# --num-workers 1: the envs step in this process (worker processes take seconds to start; tests/test_gym_vec.py
+# shows they give the same data)
 TINY = ["--device", "cpu", "--num-envs", "2", "--num-eval-envs", "2", "--batch-size", "32",
         "--actor-hidden-dims", "16", "--critic-hidden-dims", "16", "--num-atoms", "11", "--buffer-size", "500",
-        "--num-updates", "2"]
+        "--num-updates", "2", "--num-workers", "1"]
 
 
 # --- the tanh-squashed Gaussian ---------------------------------------------------------------

@@ -11,8 +11,11 @@ import torch
 import fast_td3
 
 REPO = Path(__file__).resolve().parents[1]
+# --num-workers 1: the envs step in this process (worker processes take seconds to start; tests/test_gym_vec.py
+# shows they give the same data)
 TINY = ["--device", "cpu", "--num-envs", "2", "--num-eval-envs", "2", "--batch-size", "32", "--num-updates", "2",
-        "--actor-hidden-dims", "16", "--critic-hidden-dims", "16", "--num-atoms", "11", "--buffer-size", "500"]
+        "--actor-hidden-dims", "16", "--critic-hidden-dims", "16", "--num-atoms", "11", "--buffer-size", "500",
+        "--num-workers", "1"]
 
 
 def read_rows(path):

@@ -286,8 +286,11 @@ def test_playground_humanoid_joystick_uses_playgrounds_brax_ppo_settings():
 # The command line: run directory, resume, bad input
 # ----------------------------------------------------------------------------------------------
 
+# --num-workers 1: the envs step in this process (worker processes take seconds to start; tests/test_gym_vec.py
+# shows they give the same data)
 TINY = ["--device", "cpu", "--num-envs", "2", "--num-eval-envs", "1", "--num-steps-per-env", "16",
-        "--num-minibatches", "2", "--num-epochs", "2", "--actor-hidden-dims", "16", "--critic-hidden-dims", "16"]
+        "--num-minibatches", "2", "--num-epochs", "2", "--actor-hidden-dims", "16", "--critic-hidden-dims", "16",
+        "--num-workers", "1"]
 
 
 def read_rows(path):

@@ -20,8 +20,9 @@ spec = importlib.util.spec_from_file_location("reproduce", SCRIPT)
 reproduce = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(reproduce)
 
+# --num-workers 1: each script's envs step in its own process (worker processes take seconds to start)
 COMMON = ["--device", "cpu", "--num-envs", "2", "--num-eval-envs", "1", "--actor-hidden-dims", "16",
-          "--critic-hidden-dims", "16", "--log-interval", "1", "--eval-interval", "0"]
+          "--critic-hidden-dims", "16", "--log-interval", "1", "--eval-interval", "0", "--num-workers", "1"]
 
 
 def test_every_script_runs_to_the_budget_then_is_skipped_and_plotted(tmp_path, capsys):

@@ -24,7 +24,9 @@ from envs.gym_vec import GymVecEnv
 
 REPO = Path(__file__).resolve().parents[1]
 
-NETS = ["--device", "cpu", "--actor-hidden-dims", "16", "--critic-hidden-dims", "16"]
+# --num-workers 1: the envs step in this process (a worker process takes seconds to start, and nothing here
+# depends on them; the SIGTERM test runs with them)
+NETS = ["--device", "cpu", "--actor-hidden-dims", "16", "--critic-hidden-dims", "16", "--num-workers", "1"]
 OFF_POLICY = [*NETS, "--num-envs", "2", "--num-eval-envs", "1", "--batch-size", "32", "--num-atoms", "11",
               "--buffer-size", "500", "--num-updates", "1"]
 # (module, its tiny flags, env steps per iteration): checkpoints every 4 iterations, rows every 2
@@ -225,7 +227,7 @@ def test_sigterm_writes_a_checkpoint_that_resumes(tmp_path, capsys, preempt, mod
     learning_starts = [] if module is ppo_baseline else ["--learning-starts", "2"]
     stdout = preempt(REPO / f"{module.__name__}.py", ["--env", "Pendulum-v1", "--total-steps", "10000000",
                                                       "--log-interval", "2", "--eval-interval", "0",
-                                                      *learning_starts, *tiny], out)
+                                                      *learning_starts, *tiny, "--num-workers", "2"], out)
     checkpoints = list((out / "checkpoints").glob("step_*.pt"))
     assert len(checkpoints) == 1 and not (out / "checkpoints" / "final.pt").exists()
     assert f"stopped by SIGTERM; continue with --resume {checkpoints[0]}" in stdout

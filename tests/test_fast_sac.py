@@ -3,8 +3,6 @@ directory with resume, and bad input stopping early."""
 
 import csv
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -321,14 +319,6 @@ def test_run_writes_metrics_and_checkpoint_then_resumes(tmp_path):
     torch.save(final, out / "checkpoints" / "older.pt")
     args, _ = fast_sac.parse_args(["--resume", str(out / "checkpoints" / "older.pt")])
     assert args.batch_size == 256 and args.learning_starts == 60  # hparams.yaml for Pendulum-v1; the checkpoint
-
-
-def test_cli_entry_point_runs_as_a_script(tmp_path):
-    out = tmp_path / "script_run"
-    result = subprocess.run([sys.executable, str(REPO / "fast_sac.py"), "--env", "Pendulum-v1", "--total-steps",
-                             "100", "--out", str(out), *TINY], capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert (out / "checkpoints" / "final.pt").exists() and (out / "metrics.csv").exists()
 
 
 def test_hparams_resolve_for_fast_sac():

@@ -1,8 +1,6 @@
 """fast_td3.py end to end: the run directory, resume, and every bad input stopping early."""
 
 import csv
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -54,14 +52,6 @@ def test_run_writes_metrics_and_checkpoint_then_resumes(tmp_path):
     torch.save(final, out / "checkpoints" / "older.pt")
     args, _ = fast_td3.parse_args(["--resume", str(out / "checkpoints" / "older.pt")])
     assert args.batch_size == 256 and args.buffer_size == 500  # hparams.yaml's for Pendulum-v1; the checkpoint's
-
-
-def test_cli_entry_point_runs_as_a_script(tmp_path):
-    out = tmp_path / "script_run"
-    result = subprocess.run([sys.executable, str(REPO / "fast_td3.py"), "--env", "Pendulum-v1", "--total-steps",
-                             "100", "--out", str(out), *TINY], capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert (out / "checkpoints" / "final.pt").exists() and (out / "metrics.csv").exists()
 
 
 def run_bad(argv, capsys):

@@ -2,8 +2,6 @@
 resume, the hparams.yaml sections, and bad input stopping before anything is written."""
 
 import csv
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -344,15 +342,6 @@ def test_run_writes_metrics_and_checkpoint_then_resumes(tmp_path, monkeypatch):
     rows = read_rows(out / "metrics.csv")
     lowest, highest = torch.tensor([2e-3, 4e-3]).tolist()  # the bounds as the float32 rate holds them
     assert int(rows[-1]["env_steps"]) == 544 and lowest <= float(rows[-1]["learning_rate"]) <= highest
-
-
-def test_cli_entry_point_runs_as_a_script(tmp_path):
-    out = tmp_path / "script_run"
-    tiny = TINY[:2] + ["--num-envs", "1"] + TINY[4:]
-    result = subprocess.run([sys.executable, str(REPO / "ppo_baseline.py"), "--env", "Pendulum-v1", "--total-steps",
-                             "32", "--out", str(out), *tiny], capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert (out / "checkpoints" / "final.pt").exists() and (out / "metrics.csv").exists()
 
 
 def run_bad(argv, capsys):

@@ -237,30 +237,46 @@ def test_scripts_give_eval_envs_the_auto_rule_capped_by_num_workers(script, monk
 
 
 @pytest.mark.parametrize("case", ["workers_alive", "a_worker_killed", "a_worker_failed_to_build"])
-def test_a_process_that_dies_without_closing_its_worker_envs_still_exits(case):
+def test_a_process_that_dies_without_closing_its_worker_envs_still_exits(case, tmp_path):
     # The workers ignore SIGTERM (so that a stop signal reaches the training script first), which
     # once made multiprocessing's exit handler wait for them forever after any uncaught exception;
     # with one worker dead, SubprocVecEnv.close() raises on its pipe before it reaches the others,
     # and where a worker dies building its envs, SubprocVecEnv's constructor raises.
     import subprocess
     import sys
+    import time
 
     make_kwargs = "{'no_such_option': 1}" if case == "a_worker_failed_to_build" else "None"
+    kill = "    venv.envs.processes[0].kill(); venv.envs.processes[0].join()\n" if case == "a_worker_killed" else ""
+    dying = tmp_path / "dying"  # written as the exception leaves: from then on only the exit is left
     code = ("from envs.gym_vec import GymVecEnv\n"
-            f"venv = GymVecEnv('Pendulum-v1', 2, 0, num_workers=2, make_kwargs={make_kwargs})\n"
-            "venv.reset()\n"
-            + ("venv.envs.processes[0].kill(); venv.envs.processes[0].join()\n" if case == "a_worker_killed" else "")
-            + "raise SystemExit('died with the envs open')\n")
-    repo = Path(__file__).resolve().parents[1]
-    try:
-        finished = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True, text=True,
-                                  timeout=60)
-    except subprocess.TimeoutExpired:
-        pytest.fail("the process hung at exit, waiting for its worker processes")
+            "try:\n"
+            f"    venv = GymVecEnv('Pendulum-v1', 2, 0, num_workers=2, make_kwargs={make_kwargs})\n"
+            "    venv.reset()\n"
+            + kill
+            + "    raise SystemExit('died with the envs open')\n"
+            f"finally:\n    open({str(dying)!r}, 'w').close()\n")
+    with open(tmp_path / "stderr", "w+") as stderr_file:
+        process = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1],
+                                   stdout=subprocess.DEVNULL, stderr=stderr_file)
+        try:
+            # Starting the workers takes what it takes (tens of seconds on a loaded machine); the exit
+            # after the exception takes a moment, and a hang there lasts forever.
+            started = time.monotonic()
+            while not dying.exists() and process.poll() is None and time.monotonic() - started < 600:
+                time.sleep(0.1)
+            assert dying.exists(), "the process ended, or its envs never started, before the exception"
+            process.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            pytest.fail("the process hung at exit, waiting for its worker processes")
+        finally:
+            process.kill()
+        stderr_file.seek(0)
+        stderr = stderr_file.read()
     if case == "a_worker_failed_to_build":  # the worker's own traceback names the cause
-        assert finished.returncode == 1 and "unexpected keyword argument 'no_such_option'" in finished.stderr
+        assert process.returncode == 1 and "unexpected keyword argument 'no_such_option'" in stderr
     else:
-        assert (finished.returncode, finished.stderr.strip().splitlines()[-1]) == (1, "died with the envs open")
+        assert (process.returncode, stderr.strip().splitlines()[-1]) == (1, "died with the envs open")
 
 
 def test_worker_envs_dropped_unclosed_end_their_workers():

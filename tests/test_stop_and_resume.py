@@ -486,15 +486,28 @@ def test_a_key_first_logged_later_widens_the_metrics_header(tmp_path, module, ti
 def test_env_steps_per_s_leaves_checkpoint_writes_out(tmp_path, monkeypatch, module, tiny, per_iteration):
     """As wall_time_s does: a row after a periodic checkpoint read as a collapse of the rate (with
     multi-GB replay buffers written beside it, by orders of magnitude)."""
-    save_checkpoint, pause_s = module.save_checkpoint, 2.0
-    monkeypatch.setattr(module, "save_checkpoint", lambda *a, **k: (time.sleep(pause_s), save_checkpoint(*a, **k)))
+    # The run's clock (time.perf_counter) runs on made-up time, so that no load on the machine moves the
+    # rates: each step of the 2 envs takes step_s, each checkpoint write pause_s, the rest next to nothing.
+    step_s, pause_s, made_up = 100.0, 1e6, [0.0]
+    perf_counter = time.perf_counter
+    monkeypatch.setattr(time, "perf_counter", lambda: perf_counter() + made_up[0])
+
+    def taking(seconds, function):
+        def run(*args, **kwargs):
+            made_up[0] += seconds
+            return function(*args, **kwargs)
+        return run
+
+    monkeypatch.setattr(GymVecEnv, "step", taking(step_s, GymVecEnv.step))
+    monkeypatch.setattr(module, "save_checkpoint", taking(pause_s, module.save_checkpoint))
     out = tmp_path / "run"
     module.main(["--env", "Pendulum-v1", "--total-steps", str(12 * per_iteration), "--out", str(out),
                  "--log-interval", "2", "--eval-interval", "0", "--save-interval", "4", *tiny])
     with open(out / "metrics.csv") as f:
         rates = [float(row["env_steps_per_s"]) for row in csv.DictReader(f)]
-    # the rows after the writes at iterations 4 and 8 would show at most 2 iterations per pause
-    assert len(rates) == 6 and min(rates) > 4 * 2 * per_iteration / pause_s
+    # 2 env steps per step_s in every row (at most: the real time comes on top); the rows after the writes
+    # at iterations 4 and 8 would show 2 iterations per pause
+    assert len(rates) == 6 and all(1 / step_s < rate <= 2 / step_s for rate in rates), rates
 
 
 @pytest.mark.parametrize("module,tiny,per_iteration", SCRIPTS)

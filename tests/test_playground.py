@@ -195,46 +195,27 @@ def test_cartpole_render_frame_or_one_line_reason(cartpole):
         assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
 
 
-def test_render_with_egl_in_a_fresh_process():
-    """MuJoCo picks its OpenGL backend at import, so EGL (headless GPUs) needs its own process."""
+def _build_and_step_cartpole(tmp_path, step: bool = True, render: bool = False,
+                             **environment) -> subprocess.CompletedProcess:
+    """A fresh process (this one's JAX cache is the test session's) builds CartpoleBalance, resets
+    it, steps it (``step``) and renders a frame (``render``), and prints where JAX keeps
+    compilations; entries are written however fast they compiled."""
     script = (
-        "import numpy as np\n"
-        "from envs.playground import PlaygroundVecEnv\n"
-        "env = PlaygroundVecEnv('CartpoleBalance', 1, seed=0)\n"
-        "env.reset()\n"
-        "try:\n"
-        "    frame = env.render()\n"
-        "except NotImplementedError as error:\n"
-        "    print('NO-RENDERER', error)\n"
-        "else:\n"
-        "    assert frame.dtype == np.uint8 and frame.shape == (240, 320, 3), frame.shape\n"
-        "    assert frame.std() > 0, 'blank frame'\n"
-        "    print('FRAME')\n"
-    )
-    environment = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    result = subprocess.run(
-        [sys.executable, "-c", script],
-        cwd=Path(__file__).resolve().parents[1],
-        env=environment,
-        capture_output=True,
-        text=True,
-        timeout=240,
-    )
-    assert result.returncode == 0, result.stderr[-3000:]
-    assert "FRAME" in result.stdout or "NO-RENDERER" in result.stdout, result.stdout
-
-
-def _build_and_step_cartpole(tmp_path, **environment) -> subprocess.CompletedProcess:
-    """A fresh process (this one's JAX cache is the test session's) builds and steps CartpoleBalance
-    and prints where JAX keeps compilations; entries are written however fast they compiled."""
-    script = (
-        "import jax, torch\n"
+        "import jax, numpy as np, torch\n"
         "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)\n"
         "from envs.playground import PlaygroundVecEnv\n"
         "env = PlaygroundVecEnv('CartpoleBalance', 2, seed=0)\n"
         "env.reset()\n"
-        "env.step(torch.zeros(2, env.num_actions))\n"
-        "print('CACHE', jax.config.jax_compilation_cache_dir)\n"
+        + ("env.step(torch.zeros(2, env.num_actions))\n" if step else "")
+        + "print('CACHE', jax.config.jax_compilation_cache_dir)\n"
+        + ("try:\n"
+           "    frame = env.render()\n"
+           "except NotImplementedError as error:\n"
+           "    print('NO-RENDERER', error)\n"
+           "else:\n"
+           "    assert frame.dtype == np.uint8 and frame.shape == (240, 320, 3), frame.shape\n"
+           "    assert frame.std() > 0, 'blank frame'\n"
+           "    print('FRAME')\n" if render else "")
     )
     inherited = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
     result = subprocess.run(
@@ -246,11 +227,14 @@ def _build_and_step_cartpole(tmp_path, **environment) -> subprocess.CompletedPro
     return result
 
 
-def test_compilations_are_kept_between_runs_by_default(tmp_path):
-    result = _build_and_step_cartpole(tmp_path)
+def test_compilations_are_kept_between_runs_by_default_and_a_fresh_process_renders_with_egl(tmp_path):
+    """One fresh process for both: MuJoCo picks its OpenGL backend at import, so EGL (headless GPUs)
+    needs its own process, and the default compilation cache is set where none was configured."""
+    result = _build_and_step_cartpole(tmp_path, render=True, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     default_dir = tmp_path / "xdg" / "fast_td3" / "jax"
     assert f"CACHE {default_dir}\n" in result.stdout
     assert list(default_dir.glob("jit__step_all-*")) and list(default_dir.glob("jit__reset_all-*"))
+    assert "FRAME" in result.stdout or "NO-RENDERER" in result.stdout, result.stdout
 
 
 def test_a_compilation_cache_the_user_chose_wins(tmp_path):
@@ -258,7 +242,8 @@ def test_a_compilation_cache_the_user_chose_wins(tmp_path):
     result = _build_and_step_cartpole(tmp_path, JAX_COMPILATION_CACHE_DIR=str(chosen))
     assert f"CACHE {chosen}\n" in result.stdout and list(chosen.glob("jit__step_all-*"))
     assert not (tmp_path / "xdg" / "fast_td3").exists()
-    result = _build_and_step_cartpole(tmp_path, JAX_ENABLE_COMPILATION_CACHE="false")
+    # switched off: no cache set, and the reset's compilation (a cache entry, were it on) written nowhere
+    result = _build_and_step_cartpole(tmp_path, step=False, JAX_ENABLE_COMPILATION_CACHE="false")
     assert "CACHE None\n" in result.stdout and not (tmp_path / "xdg" / "fast_td3").exists()
 
 

@@ -1,7 +1,8 @@
 """PlaygroundVecEnv (envs/playground.py) against the VecEnv contract and raw MuJoCo Playground.
 
 MJX compiles slowly on CPU (a T1 step takes a minute or more), so each env is built and compiled
-once per module by a fixture, and every test that uses it starts with its own reset().
+once by a fixture (T1: the session's, conftest.t1_flat, which tests/test_sim2sim.py shares), and
+every test that uses it starts with its own reset().
 """
 
 from __future__ import annotations
@@ -36,9 +37,10 @@ def cartpole_raw_step(cartpole):
     return jax.jit(jax.vmap(cartpole.playground_env.step))
 
 
-@pytest.fixture(scope="module")
-def t1(menagerie_path) -> PlaygroundVecEnv:
-    return PlaygroundVecEnv("T1JoystickFlatTerrain", NUM_ENVS, seed=0, menagerie_path=menagerie_path)
+@pytest.fixture
+def t1(t1_flat) -> PlaygroundVecEnv:
+    """The session's T1JoystickFlatTerrain: 2 envs of 30-step episodes."""
+    return t1_flat
 
 
 def random_actions(env: PlaygroundVecEnv, generator: torch.Generator) -> torch.Tensor:
@@ -193,46 +195,27 @@ def test_cartpole_render_frame_or_one_line_reason(cartpole):
         assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
 
 
-def test_render_with_egl_in_a_fresh_process():
-    """MuJoCo picks its OpenGL backend at import, so EGL (headless GPUs) needs its own process."""
+def _build_and_step_cartpole(tmp_path, step: bool = True, render: bool = False,
+                             **environment) -> subprocess.CompletedProcess:
+    """A fresh process (this one's JAX cache is the test session's) builds CartpoleBalance, resets
+    it, steps it (``step``) and renders a frame (``render``), and prints where JAX keeps
+    compilations; entries are written however fast they compiled."""
     script = (
-        "import numpy as np\n"
-        "from envs.playground import PlaygroundVecEnv\n"
-        "env = PlaygroundVecEnv('CartpoleBalance', 1, seed=0)\n"
-        "env.reset()\n"
-        "try:\n"
-        "    frame = env.render()\n"
-        "except NotImplementedError as error:\n"
-        "    print('NO-RENDERER', error)\n"
-        "else:\n"
-        "    assert frame.dtype == np.uint8 and frame.shape == (240, 320, 3), frame.shape\n"
-        "    assert frame.std() > 0, 'blank frame'\n"
-        "    print('FRAME')\n"
-    )
-    environment = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    result = subprocess.run(
-        [sys.executable, "-c", script],
-        cwd=Path(__file__).resolve().parents[1],
-        env=environment,
-        capture_output=True,
-        text=True,
-        timeout=240,
-    )
-    assert result.returncode == 0, result.stderr[-3000:]
-    assert "FRAME" in result.stdout or "NO-RENDERER" in result.stdout, result.stdout
-
-
-def _build_and_step_cartpole(tmp_path, **environment) -> subprocess.CompletedProcess:
-    """A fresh process (this one's JAX cache is the test session's) builds and steps CartpoleBalance
-    and prints where JAX keeps compilations; entries are written however fast they compiled."""
-    script = (
-        "import jax, torch\n"
+        "import jax, numpy as np, torch\n"
         "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)\n"
         "from envs.playground import PlaygroundVecEnv\n"
         "env = PlaygroundVecEnv('CartpoleBalance', 2, seed=0)\n"
         "env.reset()\n"
-        "env.step(torch.zeros(2, env.num_actions))\n"
-        "print('CACHE', jax.config.jax_compilation_cache_dir)\n"
+        + ("env.step(torch.zeros(2, env.num_actions))\n" if step else "")
+        + "print('CACHE', jax.config.jax_compilation_cache_dir)\n"
+        + ("try:\n"
+           "    frame = env.render()\n"
+           "except NotImplementedError as error:\n"
+           "    print('NO-RENDERER', error)\n"
+           "else:\n"
+           "    assert frame.dtype == np.uint8 and frame.shape == (240, 320, 3), frame.shape\n"
+           "    assert frame.std() > 0, 'blank frame'\n"
+           "    print('FRAME')\n" if render else "")
     )
     inherited = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
     result = subprocess.run(
@@ -244,11 +227,14 @@ def _build_and_step_cartpole(tmp_path, **environment) -> subprocess.CompletedPro
     return result
 
 
-def test_compilations_are_kept_between_runs_by_default(tmp_path):
-    result = _build_and_step_cartpole(tmp_path)
+def test_compilations_are_kept_between_runs_by_default_and_a_fresh_process_renders_with_egl(tmp_path):
+    """One fresh process for both: MuJoCo picks its OpenGL backend at import, so EGL (headless GPUs)
+    needs its own process, and the default compilation cache is set where none was configured."""
+    result = _build_and_step_cartpole(tmp_path, render=True, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     default_dir = tmp_path / "xdg" / "fast_td3" / "jax"
     assert f"CACHE {default_dir}\n" in result.stdout
     assert list(default_dir.glob("jit__step_all-*")) and list(default_dir.glob("jit__reset_all-*"))
+    assert "FRAME" in result.stdout or "NO-RENDERER" in result.stdout, result.stdout
 
 
 def test_a_compilation_cache_the_user_chose_wins(tmp_path):
@@ -256,7 +242,8 @@ def test_a_compilation_cache_the_user_chose_wins(tmp_path):
     result = _build_and_step_cartpole(tmp_path, JAX_COMPILATION_CACHE_DIR=str(chosen))
     assert f"CACHE {chosen}\n" in result.stdout and list(chosen.glob("jit__step_all-*"))
     assert not (tmp_path / "xdg" / "fast_td3").exists()
-    result = _build_and_step_cartpole(tmp_path, JAX_ENABLE_COMPILATION_CACHE="false")
+    # switched off: no cache set, and the reset's compilation (a cache entry, were it on) written nowhere
+    result = _build_and_step_cartpole(tmp_path, step=False, JAX_ENABLE_COMPILATION_CACHE="false")
     assert "CACHE None\n" in result.stdout and not (tmp_path / "xdg" / "fast_td3").exists()
 
 
@@ -270,21 +257,21 @@ def test_t1_sizes_match_raw_playground(t1):
     assert t1.num_obs == sizes["state"][0]
     assert t1.num_critic_obs == sizes["privileged_state"][0]
     assert t1.num_actions == raw.action_size
-    assert t1.max_episode_length == 1000
+    assert t1.max_episode_length == 30  # the episode_length asked for
     # Push perturbations are off unless asked for.
     assert not raw._config.push_config.enable
 
     obs, critic_obs = t1.reset()
-    assert obs.shape == (NUM_ENVS, t1.num_obs) and critic_obs.shape == (NUM_ENVS, t1.num_critic_obs)
+    assert obs.shape == (2, t1.num_obs) and critic_obs.shape == (2, t1.num_critic_obs)
     generator = torch.Generator().manual_seed(2)
     for _ in range(3):
         obs, rewards, dones, infos = t1.step(random_actions(t1, generator))
-        assert obs.shape == (NUM_ENVS, t1.num_obs)
-        assert infos["critic_obs"].shape == (NUM_ENVS, t1.num_critic_obs)
-        assert infos["final_critic_obs"].shape == (NUM_ENVS, t1.num_critic_obs)
+        assert obs.shape == (2, t1.num_obs)
+        assert infos["critic_obs"].shape == (2, t1.num_critic_obs)
+        assert infos["final_critic_obs"].shape == (2, t1.num_critic_obs)
         assert rewards.isfinite().all() and obs.isfinite().all()
         assert "reward/tracking_lin_vel" in infos["log"]
-    assert infos["episode_length"].tolist() == [3] * NUM_ENVS
+    assert infos["episode_length"].tolist() == [3] * 2
 
 
 def test_raw_t1_reset_and_step_state_types_differ(t1):
@@ -316,6 +303,7 @@ def test_t1_domain_randomization_builds(t1, menagerie_path):
     )
     sizes = (env.num_obs, env.num_critic_obs, env.num_actions)
     assert sizes == (t1.num_obs, t1.num_critic_obs, t1.num_actions)
+    assert env.max_episode_length == 1000  # the task's own, without episode_length
 
 
 # --- names, options, Menagerie ---

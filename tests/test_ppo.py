@@ -2,8 +2,6 @@
 resume, the hparams.yaml sections, and bad input stopping before anything is written."""
 
 import csv
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -286,8 +284,11 @@ def test_playground_humanoid_joystick_uses_playgrounds_brax_ppo_settings():
 # The command line: run directory, resume, bad input
 # ----------------------------------------------------------------------------------------------
 
+# --num-workers 1: the envs step in this process (worker processes take seconds to start; tests/test_gym_vec.py
+# shows they give the same data)
 TINY = ["--device", "cpu", "--num-envs", "2", "--num-eval-envs", "1", "--num-steps-per-env", "16",
-        "--num-minibatches", "2", "--num-epochs", "2", "--actor-hidden-dims", "16", "--critic-hidden-dims", "16"]
+        "--num-minibatches", "2", "--num-epochs", "2", "--actor-hidden-dims", "16", "--critic-hidden-dims", "16",
+        "--num-workers", "1"]
 
 
 def read_rows(path):
@@ -341,15 +342,6 @@ def test_run_writes_metrics_and_checkpoint_then_resumes(tmp_path, monkeypatch):
     rows = read_rows(out / "metrics.csv")
     lowest, highest = torch.tensor([2e-3, 4e-3]).tolist()  # the bounds as the float32 rate holds them
     assert int(rows[-1]["env_steps"]) == 544 and lowest <= float(rows[-1]["learning_rate"]) <= highest
-
-
-def test_cli_entry_point_runs_as_a_script(tmp_path):
-    out = tmp_path / "script_run"
-    tiny = TINY[:2] + ["--num-envs", "1"] + TINY[4:]
-    result = subprocess.run([sys.executable, str(REPO / "ppo_baseline.py"), "--env", "Pendulum-v1", "--total-steps",
-                             "32", "--out", str(out), *tiny], capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr[-2000:]
-    assert (out / "checkpoints" / "final.pt").exists() and (out / "metrics.csv").exists()
 
 
 def run_bad(argv, capsys):

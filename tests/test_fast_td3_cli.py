@@ -192,10 +192,13 @@ def test_incomplete_or_misfitting_checkpoint_is_refused_and_left_alone(tmp_path,
     def out_of_memory(agent, state):
         raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
 
-    # out of memory while loading is a RuntimeError too, but not a checkpoint that does not fit: it propagates
+    # out of memory while loading is a RuntimeError too, but not a checkpoint that does not fit: it says so
     monkeypatch.setattr(fast_td3.FastTD3, "load_full_state", out_of_memory)
-    with pytest.raises(torch.OutOfMemoryError, match="CUDA out of memory"):
-        fast_td3.main(["--resume", str(misfit)])
+    monkeypatch.setattr(fast_td3, "free_memory", lambda device: 2**30)
+    text = run_bad(["--resume", str(misfit)], capsys)
+    assert text == ("fast_td3.py: error: out of memory (CUDA out of memory. Tried to allocate 2.00 GiB); the replay "
+                    "buffer (2 envs x 500 steps) needs 0.0 GiB of the 1.0 GiB free on cpu; use fewer --num-envs")
+    assert {path: path.read_bytes() for path in out.rglob("*") if path.is_file()} == before
 
 
 def test_resume_refuses_a_different_architecture_and_accepts_more_envs(tmp_path, capsys):

@@ -489,10 +489,12 @@ def test_incomplete_or_misfitting_checkpoint_is_refused_and_left_alone(tmp_path,
     def out_of_memory(agent, state):
         raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
 
-    # out of memory while loading is a RuntimeError too, but not a checkpoint that does not fit: it propagates
+    # out of memory while loading is a RuntimeError too, but not a checkpoint that does not fit: it says so
     monkeypatch.setattr(ppo_baseline.PPO, "load_full_state", out_of_memory)
-    with pytest.raises(torch.OutOfMemoryError, match="CUDA out of memory"):
-        ppo_baseline.main(["--resume", str(misfit), "--out", str(out)])
+    text = run_bad(["--resume", str(misfit), "--out", str(out)], capsys)
+    assert text == ("ppo_baseline.py: error: out of memory (CUDA out of memory. Tried to allocate 2.00 GiB); "
+                    "use fewer --num-envs")
+    assert not out.exists()
 
 
 def test_env_that_cannot_be_built_stops_before_anything_is_written(tmp_path, capsys, monkeypatch):

@@ -19,6 +19,9 @@ import fast_td3
 from envs import EnvError, EnvWorkerDied
 from envs.gym_vec import GymVecEnv
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+from fault_battery import children  # noqa: E402  (the /proc walk the battery's worker_sigkill case uses)
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -88,18 +91,6 @@ def test_a_worker_that_dies_during_a_step_is_named():
     assert (died.value.worker, died.value.pid, died.value.envs, died.value.exitcode) == (1, pid, range(2, 4), -9)
     assert_all_ended(venv)
     venv.close()
-
-
-def children(pid: int) -> dict[int, str]:
-    """{pid: command line} of ``pid``'s child processes."""
-    found = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) == pid:
-                found[int(stat.parent.name)] = (stat.parent / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:  # ended meanwhile
-            continue
-    return found
 
 
 def test_a_run_whose_worker_is_killed_checkpoints_and_resumes(tmp_path, capsys):
